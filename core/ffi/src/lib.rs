@@ -1,0 +1,17 @@
+//! `libspeal.a`: the speal-core C ABI as a static library.
+//!
+//! On hosted targets the library links `std` (so a host C program needs `-lpthread -ldl -lm`);
+//! on bare-metal targets (`target_os = "none"`, e.g. `thumbv7em-none-eabihf`) it is `no_std`
+//! and brings a panic handler that parks the core. The engine never panics by design: every
+//! failure is an error code, so the handler is a last line of defence only.
+#![cfg_attr(target_os = "none", no_std)]
+
+pub use speal_core::capi;
+
+#[cfg(target_os = "none")]
+#[panic_handler]
+fn panic(_: &core::panic::PanicInfo<'_>) -> ! {
+    loop {
+        core::hint::spin_loop();
+    }
+}

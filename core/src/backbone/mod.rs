@@ -1,0 +1,3 @@
+//! KPConv-FPN backbone (facts §2–§3).
+
+pub mod params;

@@ -1,0 +1,3 @@
+//! Skeleton Extraction Module (spec §2).
+
+pub mod params;

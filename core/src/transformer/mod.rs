@@ -1,0 +1,3 @@
+//! Skeleton-Aware Geometric Transformer (facts §4, spec §3).
+
+pub mod params;

@@ -1,0 +1,318 @@
+//! Static memory model: capacities, the workspace plan, and the caller's arena.
+//!
+//! The engine allocates nothing. All intermediate data lives in one caller-provided byte arena
+//! whose exact size, [`workspace_bytes`], is a `const fn` of the model configuration and a
+//! [`Capacity`]. The arena is carved into 64-byte aligned regions in a fixed order
+//! ([`region`]); the same function lists them for the size query and for the engine, so the two
+//! cannot drift apart.
+//!
+//! Why a caller arena rather than const-generic buffers: the layout (stage count, widths,
+//! neighbour limits) is read from the blob at run time, so buffer sizes are not known to the
+//! type system of the firmware that links the engine. A const generic [`Arena<N>`] bridges the
+//! two when the model is known at build time:
+//!
+//! ```
+//! use speal_core::{config::ModelConfig, workspace::{Arena, Capacity, Workspace, workspace_bytes}};
+//! const CONFIG: ModelConfig = ModelConfig::geotransformer_3dmatch();
+//! const CAP: Capacity = Capacity::for_points(2_000);
+//! const BYTES: usize = workspace_bytes(&CONFIG, &CAP);
+//! // Firmware would use a `static mut` or a `StaticCell`; `Mutex::new` is `const` too.
+//! static ARENA: std::sync::Mutex<Arena<BYTES>> = std::sync::Mutex::new(Arena::new());
+//! let mut arena = ARENA.lock().unwrap();
+//! let ws = Workspace::new(arena.as_mut_slice(), &CONFIG, &CAP).unwrap();
+//! assert_eq!(ws.capacity().points, 2_000);
+//! ```
+
+use crate::config::{MAX_STAGES, ModelConfig};
+use crate::error::{Error, Resource, Result};
+
+/// Alignment of every region inside the arena.
+pub const REGION_ALIGN: usize = 64;
+/// Alignment the arena's first byte must have.
+pub const ARENA_ALIGN: usize = 8;
+/// Index type of neighbour tables.
+pub type Index = u32;
+
+/// The largest inputs a workspace is planned for. Exceeding any of them at run time returns
+/// [`Error::CapacityExceeded`] naming the resource; nothing is truncated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Capacity {
+    /// Input points per cloud (pyramid level 0).
+    pub points: u32,
+    /// Points per cloud at each level `s ≥ 1`; 0 means "as level s − 1" (grid subsampling never
+    /// adds points, so the default is always safe). Entry 0 is ignored (it is `points`).
+    pub level_points: [u32; MAX_STAGES],
+    /// Skeleton points per cloud; must be at least the model's N_s.
+    pub skeleton: u32,
+    /// Dense output correspondences; 0 means the model's exact worst case
+    /// (`(N_c) · K · topk`: mutual top-k admits at most `K · topk` per patch pair).
+    pub correspondences: u32,
+}
+
+impl Capacity {
+    /// `points` per cloud at every level, 64 skeleton points, worst-case correspondences.
+    pub const fn for_points(points: u32) -> Capacity {
+        Capacity {
+            points,
+            level_points: [0; MAX_STAGES],
+            skeleton: 64,
+            correspondences: 0,
+        }
+    }
+
+    /// The same capacity with level `s` capped at `n` points per cloud.
+    pub const fn with_level(mut self, s: usize, n: u32) -> Capacity {
+        if s < MAX_STAGES {
+            self.level_points[s] = n;
+        }
+        self
+    }
+
+    /// Points per cloud at level `s`, with the "as the previous level" rule applied.
+    pub const fn level(&self, s: usize) -> u32 {
+        let mut n = self.points;
+        let mut i = 1;
+        while i <= s && i < MAX_STAGES {
+            if self.level_points[i] != 0 {
+                n = self.level_points[i];
+            }
+            i += 1;
+        }
+        n
+    }
+
+    /// Superpoints per cloud (the coarsest level).
+    pub const fn superpoints(&self, config: &ModelConfig) -> u32 {
+        self.level(config.num_stages() - 1)
+    }
+
+    /// Dense correspondences, with the worst-case rule applied.
+    pub const fn correspondences(&self, config: &ModelConfig) -> u32 {
+        if self.correspondences != 0 {
+            return self.correspondences;
+        }
+        let n = config.matching.num_correspondences as u32;
+        let k = config.matching.num_points_in_patch as u32;
+        n.saturating_mul(k)
+            .saturating_mul(config.registration.topk as u32)
+    }
+
+    /// Checks the capacity against itself and the model.
+    pub fn validate(&self, config: &ModelConfig) -> Result<()> {
+        if self.points == 0 {
+            return Err(Error::InvalidCapacity { field: "points" });
+        }
+        for s in 1..config.num_stages() {
+            if self.level(s) > self.level(s - 1) {
+                return Err(Error::InvalidCapacity {
+                    field: "level_points",
+                });
+            }
+        }
+        if config.has_skeleton() && self.skeleton < config.skeleton.num_skeleton as u32 {
+            return Err(Error::CapacityExceeded {
+                what: Resource::SkeletonPoints,
+                needed: config.skeleton.num_skeleton as u64,
+                capacity: self.skeleton as u64,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// One region of the arena.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Region {
+    /// What the region holds, e.g. `pyramid.neighbors`.
+    pub name: &'static str,
+    /// Pyramid level the region belongs to, if any.
+    pub level: Option<u8>,
+    /// Size in bytes (before alignment padding).
+    pub bytes: usize,
+}
+
+const fn r(name: &'static str, level: usize, bytes: usize) -> Region {
+    Region {
+        name,
+        level: Some(level as u8),
+        bytes,
+    }
+}
+
+/// Stacked rows (ref + src) at level `s`.
+const fn rows(cap: &Capacity, s: usize) -> usize {
+    2 * cap.level(s) as usize
+}
+
+const F32: usize = 4;
+const IDX: usize = core::mem::size_of::<Index>();
+
+/// The `i`-th region of the workspace for (`config`, `cap`), or `None` past the last.
+///
+/// Order: stacked input; per level ≥ 1 the stacked points; per level the neighbour tables
+/// (facts §1.4: `neighbors[s]`, `subsampling[s]`, `upsampling[s]` for s ≥ 1; `upsampling[0]`
+/// is never used by the backbone and is not built); the pyramid scratch (voxel keys and sort
+/// order of one cloud). Stages after the pyramid add their regions after these.
+pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
+    let l = config.num_stages();
+    let mut i = i;
+    if i == 0 {
+        return Some(Region {
+            name: "input.points",
+            level: Some(0),
+            bytes: rows(cap, 0) * 3 * F32,
+        });
+    }
+    i -= 1;
+    if i < l - 1 {
+        let s = i + 1;
+        return Some(r("pyramid.points", s, rows(cap, s) * 3 * F32));
+    }
+    i -= l - 1;
+    if i < l {
+        let s = i;
+        return Some(r(
+            "pyramid.neighbors",
+            s,
+            rows(cap, s) * config.neighbor_limit(s) * IDX,
+        ));
+    }
+    i -= l;
+    if i < l - 1 {
+        let s = i;
+        return Some(r(
+            "pyramid.subsampling",
+            s,
+            rows(cap, s + 1) * config.neighbor_limit(s) * IDX,
+        ));
+    }
+    i -= l - 1;
+    if i < l - 2 {
+        let s = i + 1;
+        return Some(r(
+            "pyramid.upsampling",
+            s,
+            rows(cap, s) * config.neighbor_limit(s + 1) * IDX,
+        ));
+    }
+    i -= l - 2;
+    if i == 0 {
+        // One cloud at a time: a u64 voxel key and a u32 order entry per point.
+        return Some(Region {
+            name: "pyramid.scratch",
+            level: None,
+            bytes: cap.points as usize * (8 + 4),
+        });
+    }
+    None
+}
+
+/// Exact arena bytes for (`config`, `cap`): the regions of [`region`], each padded to
+/// [`REGION_ALIGN`].
+pub const fn workspace_bytes(config: &ModelConfig, cap: &Capacity) -> usize {
+    let mut total = 0usize;
+    let mut i = 0;
+    while let Some(reg) = region(config, cap, i) {
+        total += reg.bytes.div_ceil(REGION_ALIGN) * REGION_ALIGN;
+        i += 1;
+    }
+    total
+}
+
+/// Byte offset of region `i` in the arena (its start is [`REGION_ALIGN`]-aligned).
+pub const fn region_offset(config: &ModelConfig, cap: &Capacity, i: usize) -> usize {
+    let mut off = 0usize;
+    let mut j = 0;
+    while j < i {
+        match region(config, cap, j) {
+            Some(reg) => off += reg.bytes.div_ceil(REGION_ALIGN) * REGION_ALIGN,
+            None => break,
+        }
+        j += 1;
+    }
+    off
+}
+
+/// Iterates over the regions of (`config`, `cap`).
+pub fn regions(config: &ModelConfig, cap: &Capacity) -> impl Iterator<Item = Region> {
+    let config = *config;
+    let cap = *cap;
+    (0..).map_while(move |i| region(&config, &cap, i))
+}
+
+/// A byte arena with the alignment the engine prefers, sized at compile time; `const`
+/// constructible so it can live in a `static`.
+#[repr(C, align(64))]
+#[derive(Debug)]
+pub struct Arena<const N: usize> {
+    bytes: [u8; N],
+}
+
+impl<const N: usize> Arena<N> {
+    /// A zeroed arena.
+    pub const fn new() -> Self {
+        Arena { bytes: [0; N] }
+    }
+
+    /// The arena bytes.
+    pub fn as_slice(&self) -> &[u8] {
+        &self.bytes
+    }
+
+    /// The arena bytes, mutably (what the engine takes).
+    pub fn as_mut_slice(&mut self) -> &mut [u8] {
+        &mut self.bytes
+    }
+}
+
+impl<const N: usize> Default for Arena<N> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// A caller arena checked against a plan: large enough and aligned.
+#[derive(Debug)]
+pub struct Workspace<'w> {
+    arena: &'w mut [u8],
+    config: ModelConfig,
+    cap: Capacity,
+}
+
+impl<'w> Workspace<'w> {
+    /// Checks `arena` against the plan for (`config`, `cap`).
+    pub fn new(arena: &'w mut [u8], config: &ModelConfig, cap: &Capacity) -> Result<Self> {
+        config.validate()?;
+        cap.validate(config)?;
+        if !(arena.as_ptr() as usize).is_multiple_of(ARENA_ALIGN) {
+            return Err(Error::MemoryMisaligned {
+                required: ARENA_ALIGN as u32,
+            });
+        }
+        let needed = workspace_bytes(config, cap);
+        if arena.len() < needed {
+            return Err(Error::CapacityExceeded {
+                what: Resource::Bytes,
+                needed: needed as u64,
+                capacity: arena.len() as u64,
+            });
+        }
+        Ok(Workspace {
+            arena,
+            config: *config,
+            cap: *cap,
+        })
+    }
+
+    /// The capacity this workspace was planned for.
+    pub fn capacity(&self) -> &Capacity {
+        &self.cap
+    }
+
+    /// Bytes of region `i` (without padding), mutably; `None` past the last region.
+    pub fn region_mut(&mut self, i: usize) -> Option<&mut [u8]> {
+        let reg = region(&self.config, &self.cap, i)?;
+        let off = region_offset(&self.config, &self.cap, i);
+        self.arena.get_mut(off..off + reg.bytes)
+    }
+}

@@ -1,0 +1,112 @@
+//! LAS and LAZ reading through the `las` crate (LAZ via its `laz` feature).
+//!
+//! Before a LAZ file reaches the decompressor, its LASzip description and chunk table
+//! header are checked here: the decompressor trusts them and would otherwise panic or
+//! attempt huge allocations on a damaged file.
+
+use std::fs::File;
+use std::io::{BufReader, Read, Seek, SeekFrom};
+
+use las::{Header, PointDataBuilder, Reader};
+
+use super::{CloudError, CloudFormat, Input, PointSink};
+
+const FORMAT: CloudFormat = CloudFormat::Las;
+
+/// Points decoded per batch, so a header's point count never sizes an allocation.
+const BATCH: u64 = 1 << 16;
+
+pub(crate) fn read(input: Input<'_>) -> Result<PointSink, CloudError> {
+    let path = input.path;
+    let malformed = |e: las::Error| CloudError::malformed(path, FORMAT, e.to_string());
+    let mut file = BufReader::new(input.file);
+    let header = Header::new(&mut file).map_err(malformed)?;
+    if header.point_format().is_compressed {
+        let data_start = file
+            .stream_position()
+            .map_err(|e| CloudError::io(path, e))?;
+        check_laz(&header, &mut file, data_start, input.len)
+            .map_err(|reason| CloudError::malformed(path, FORMAT, reason))?;
+    }
+    file.seek(SeekFrom::Start(0))
+        .map_err(|e| CloudError::io(path, e))?;
+
+    let mut reader = Reader::new(file).map_err(malformed)?;
+    let declared = reader.header().number_of_points();
+    let mut sink = PointSink::with_capacity(usize::try_from(declared).unwrap_or(0));
+    let mut batch = PointDataBuilder::new().for_header(reader.header()).build();
+    loop {
+        let n = reader.fill_points(BATCH, &mut batch).map_err(malformed)?;
+        if n == 0 {
+            break;
+        }
+        // `x()`, `y()`, `z()` apply the header's scale and offset in f64.
+        for ((x, y), z) in batch.x().zip(batch.y()).zip(batch.z()) {
+            sink.push_f64([x, y, z]);
+        }
+    }
+    Ok(sink)
+}
+
+/// Checks what the LAZ decompressor takes on trust: a non-empty item list whose sizes add
+/// up to the point record, and a chunk count the file could hold.
+fn check_laz(
+    header: &Header,
+    file: &mut BufReader<File>,
+    data_start: u64,
+    file_len: u64,
+) -> Result<(), String> {
+    let vlr = header.laz_vlr().map_err(|e| e.to_string())?;
+    let items = vlr.items();
+    let item_bytes: u64 = items.iter().map(|item| u64::from(item.size())).sum();
+    let record_bytes = u64::from(header.point_format().len());
+    if items.is_empty() || item_bytes != record_bytes {
+        return Err(format!(
+            "LASzip items describe {item_bytes}-byte points but the point format has {record_bytes}-byte records"
+        ));
+    }
+    // Compressor types 2 (point-wise chunked) and 3 (layered chunked) have a chunk table.
+    let compressor = header
+        .vlrs()
+        .iter()
+        .find(|v| v.user_id == "laszip encoded" && v.record_id == 22204)
+        .and_then(|v| v.data.first_chunk::<2>())
+        .map(|b| u16::from_le_bytes(*b));
+    if matches!(compressor, Some(2 | 3))
+        && let Some(chunks) = chunk_count(file, data_start)
+        && chunks > file_len
+    {
+        return Err(format!(
+            "LAZ chunk table declares {chunks} chunks in a {file_len}-byte file"
+        ));
+    }
+    Ok(())
+}
+
+/// The chunk count from the LAZ chunk table header, located as the decompressor does:
+/// through the offset at the start of the point data, or the copy in the last 8 bytes.
+/// `None` where there is no readable table (the decompressor then reports the problem).
+fn chunk_count(file: &mut BufReader<File>, data_start: u64) -> Option<u64> {
+    let start = i64::try_from(data_start).ok()?;
+    file.seek(SeekFrom::Start(data_start)).ok()?;
+    let mut offset = read_i64(file)?;
+    if offset <= start {
+        file.seek(SeekFrom::End(-8)).ok()?;
+        offset = read_i64(file)?;
+        if offset <= start {
+            return None;
+        }
+    }
+    file.seek(SeekFrom::Start(u64::try_from(offset).ok()?))
+        .ok()?;
+    let mut table = [0u8; 8];
+    file.read_exact(&mut table).ok()?;
+    let (_version, count) = table.split_at(4);
+    Some(u64::from(u32::from_le_bytes(count.try_into().ok()?)))
+}
+
+fn read_i64(file: &mut BufReader<File>) -> Option<i64> {
+    let mut bytes = [0u8; 8];
+    file.read_exact(&mut bytes).ok()?;
+    Some(i64::from_le_bytes(bytes))
+}
