@@ -26,6 +26,7 @@ pub mod config;
 pub mod error;
 pub mod input;
 pub mod model;
+pub mod pyramid;
 pub mod skeleton;
 pub mod tensor;
 pub mod transformer;

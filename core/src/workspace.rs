@@ -316,3 +316,64 @@ impl<'w> Workspace<'w> {
         self.arena.get_mut(off..off + reg.bytes)
     }
 }
+
+/// Hands out consecutive regions of an arena, each [`REGION_ALIGN`]-aligned, as typed slices
+/// that live as long as the arena borrow. Stages take their regions in the order of
+/// [`region`], so what they take matches the size query exactly.
+#[derive(Debug)]
+pub struct Carver<'w> {
+    rest: &'w mut [u8],
+    offset: usize,
+}
+
+impl<'w> Carver<'w> {
+    /// Starts at the beginning of `arena` (which must be [`ARENA_ALIGN`]-aligned).
+    pub fn new(arena: &'w mut [u8]) -> Result<Self> {
+        if !(arena.as_ptr() as usize).is_multiple_of(ARENA_ALIGN) {
+            return Err(Error::MemoryMisaligned {
+                required: ARENA_ALIGN as u32,
+            });
+        }
+        Ok(Carver {
+            rest: arena,
+            offset: 0,
+        })
+    }
+
+    /// Bytes handed out so far, padding included.
+    pub fn offset(&self) -> usize {
+        self.offset
+    }
+
+    /// The next region, `count` elements of `T`, zeroed. Fails with
+    /// [`Error::CapacityExceeded`] (resource [`Resource::Bytes`]) when the arena is too short.
+    pub fn take<T: bytemuck::Pod>(&mut self, count: usize) -> Result<&'w mut [T]> {
+        let bytes = count
+            .checked_mul(core::mem::size_of::<T>())
+            .ok_or(Error::CapacityExceeded {
+                what: Resource::Bytes,
+                needed: u64::MAX,
+                capacity: self.rest.len() as u64,
+            })?;
+        let padded = bytes.div_ceil(REGION_ALIGN) * REGION_ALIGN;
+        let short = Error::CapacityExceeded {
+            what: Resource::Bytes,
+            needed: (self.offset + padded) as u64,
+            capacity: (self.offset + self.rest.len()) as u64,
+        };
+        if self.rest.len() < bytes {
+            return Err(short);
+        }
+        let rest = core::mem::take(&mut self.rest);
+        let (head, tail) = rest.split_at_mut(bytes);
+        self.rest = match tail.len().checked_sub(padded - bytes) {
+            Some(_) => &mut tail[padded - bytes..],
+            None => &mut [],
+        };
+        self.offset += padded;
+        head.fill(0);
+        bytemuck::try_cast_slice_mut(head).map_err(|_| Error::MemoryMisaligned {
+            required: core::mem::align_of::<T>() as u32,
+        })
+    }
+}

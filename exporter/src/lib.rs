@@ -2,4 +2,5 @@
 
 pub mod blob;
 pub mod cloud;
+pub mod import;
 pub mod info;

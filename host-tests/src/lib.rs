@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+pub mod golden;
+
 use proptest::prelude::*;
 use speal_core::config::{BlockKind, BlockList, MAX_BLOCKS, MAX_STAGES, ModelConfig, Reduction};
 
