@@ -65,6 +65,8 @@ pub const SPEAL_ERR_MEMORY_MISALIGNED: i32 = 24;
 pub const SPEAL_ERR_INVALID_CAPACITY: i32 = 25;
 /// Null pointer argument.
 pub const SPEAL_ERR_NULL_ARGUMENT: i32 = 30;
+/// Internal consistency check failed (a bug, not an input problem).
+pub const SPEAL_ERR_INTERNAL: i32 = 99;
 
 // The C constants are literals (for cbindgen); these assertions tie them to the engine.
 const _: () = {
@@ -74,7 +76,8 @@ const _: () = {
     let key = TensorKey::new(Scope::Root, "");
     let s = Shape::SCALAR;
     let c = CloudId::Ref;
-    let checks: [(Error, i32); 19] = [
+    let checks: [(Error, i32); 20] = [
+        (Error::Internal, SPEAL_ERR_INTERNAL),
         (Error::BadMagic, SPEAL_ERR_BAD_MAGIC),
         (
             Error::UnsupportedVersion { found: 0 },

@@ -181,6 +181,8 @@ pub enum Error {
     },
     /// A required pointer argument of the C ABI is null.
     NullArgument,
+    /// An internal consistency check failed (a bug in the engine, never an input problem).
+    Internal,
     /// The capacity description itself is inconsistent (e.g. a level cap above the previous level's).
     InvalidCapacity {
         /// Dotted field name, e.g. `level_points[2]`.
@@ -210,6 +212,7 @@ impl Error {
             Error::MemoryMisaligned { .. } => 24,
             Error::InvalidCapacity { .. } => 25,
             Error::NullArgument => 30,
+            Error::Internal => 99,
         }
     }
 
@@ -236,6 +239,7 @@ impl Error {
         (24, c"caller memory misaligned"),
         (25, c"invalid capacity description"),
         (30, c"null pointer argument"),
+        (99, c"internal consistency check failed"),
     ];
 
     /// The one-line description of a numeric code, or `None` for an unknown code.
@@ -261,7 +265,9 @@ impl fmt::Display for Error {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.description())?;
         match *self {
-            Error::BadMagic | Error::MalformedHeader | Error::NullArgument => Ok(()),
+            Error::BadMagic | Error::MalformedHeader | Error::NullArgument | Error::Internal => {
+                Ok(())
+            }
             Error::UnsupportedVersion { found } => {
                 write!(
                     f,

@@ -25,6 +25,7 @@ pub mod blob;
 pub mod config;
 pub mod error;
 pub mod input;
+pub mod linalg;
 pub mod model;
 pub mod pyramid;
 pub mod skeleton;

@@ -60,6 +60,24 @@ impl Capacity {
         }
     }
 
+    /// `points` per cloud at level 0 and `⌈points / divisor^s⌉` at level s — a planning rule for
+    /// real scans (grid subsampling with a doubling voxel removes more than half the points per
+    /// level on LiDAR and RGB-D data: 2.5–3.7× on the shared benchmark and 3DMatch pairs). An input
+    /// that subsamples less is refused with `CapacityExceeded { LevelPoints(s) }`, never truncated.
+    pub const fn geometric(points: u32, divisor: u32) -> Capacity {
+        let mut c = Capacity::for_points(points);
+        let d = if divisor == 0 { 1 } else { divisor as u64 };
+        let mut den = 1u64;
+        let mut s = 1;
+        while s < MAX_STAGES {
+            den = den.saturating_mul(d);
+            let n = (points as u64).div_ceil(den);
+            c.level_points[s] = if n == 0 { 1 } else { n as u32 };
+            s += 1;
+        }
+        c
+    }
+
     /// The same capacity with level `s` capped at `n` points per cloud.
     pub const fn with_level(mut self, s: usize, n: u32) -> Capacity {
         if s < MAX_STAGES {
@@ -151,8 +169,9 @@ const IDX: usize = core::mem::size_of::<Index>();
 ///
 /// Order: stacked input; per level ≥ 1 the stacked points; per level the neighbour tables
 /// (facts §1.4: `neighbors[s]`, `subsampling[s]`, `upsampling[s]` for s ≥ 1; `upsampling[0]`
-/// is never used by the backbone and is not built); the pyramid scratch (voxel keys and sort
-/// order of one cloud). Stages after the pyramid add their regions after these.
+/// is never used by the backbone and is not built); the pyramid scratch (sort entries, sorted
+/// points and the candidate buffer of one cloud, see [`crate::pyramid::radius`]); then the
+/// backbone's regions ([`crate::backbone::plan::region`]). Later stages add theirs after these.
 pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
     let l = config.num_stages();
     let mut i = i;
@@ -196,15 +215,35 @@ pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Re
         ));
     }
     i -= l - 2;
-    if i == 0 {
-        // One cloud at a time: a u64 voxel key and a u32 order entry per point.
-        return Some(Region {
-            name: "pyramid.scratch",
-            level: None,
-            bytes: cap.points as usize * (8 + 4),
-        });
+    // Scratch of one cloud at a time: sorted voxel / cell entries of the points (a u64 key
+    // each), the query entries, the support points in cell order, and the candidate buffer of
+    // one radius query (2 × the largest neighbour limit).
+    let n = cap.points as usize;
+    let scratch = match i {
+        0 => ("pyramid.scratch.keys", n * 8),
+        1 => ("pyramid.scratch.queries", n * 8),
+        2 => ("pyramid.scratch.points", n * 3 * F32),
+        3 => ("pyramid.scratch.candidates", 2 * max_limit(config) * 8),
+        _ => return crate::backbone::plan::region(config, cap, i - 4),
+    };
+    Some(Region {
+        name: scratch.0,
+        level: None,
+        bytes: scratch.1,
+    })
+}
+
+/// The largest neighbour limit over the stages.
+const fn max_limit(config: &ModelConfig) -> usize {
+    let mut m = 0;
+    let mut s = 0;
+    while s < config.num_stages() {
+        if config.neighbor_limit(s) > m {
+            m = config.neighbor_limit(s);
+        }
+        s += 1;
     }
-    None
+    m
 }
 
 /// Exact arena bytes for (`config`, `cap`): the regions of [`region`], each padded to
@@ -348,13 +387,14 @@ impl<'w> Carver<'w> {
     /// The next region, `count` elements of `T`, zeroed. Fails with
     /// [`Error::CapacityExceeded`] (resource [`Resource::Bytes`]) when the arena is too short.
     pub fn take<T: bytemuck::Pod>(&mut self, count: usize) -> Result<&'w mut [T]> {
-        let bytes = count
-            .checked_mul(core::mem::size_of::<T>())
-            .ok_or(Error::CapacityExceeded {
-                what: Resource::Bytes,
-                needed: u64::MAX,
-                capacity: self.rest.len() as u64,
-            })?;
+        let bytes =
+            count
+                .checked_mul(core::mem::size_of::<T>())
+                .ok_or(Error::CapacityExceeded {
+                    what: Resource::Bytes,
+                    needed: u64::MAX,
+                    capacity: self.rest.len() as u64,
+                })?;
         let padded = bytes.div_ceil(REGION_ALIGN) * REGION_ALIGN;
         let short = Error::CapacityExceeded {
             what: Resource::Bytes,

@@ -2,5 +2,7 @@
 
 pub mod blob;
 pub mod cloud;
+pub mod export;
 pub mod import;
 pub mod info;
+pub mod reference;

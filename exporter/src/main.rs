@@ -5,8 +5,13 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Args, Parser, Subcommand};
+use clap::builder::PossibleValuesParser;
+use clap::{ArgGroup, Args, Parser, Subcommand, ValueEnum};
+use speal_core::Preset;
+use speal_core::tensor::DType;
 use speal_core::workspace::Capacity;
+use speal_exporter::export::{self, ExportOptions};
+use speal_exporter::import::BaseConfig;
 use speal_exporter::info;
 
 #[derive(Parser)]
@@ -24,8 +29,8 @@ enum Command {
     Register(Rest),
     /// Evaluate a model on a benchmark (arrives with the registration issue).
     Eval(Rest),
-    /// Convert a checkpoint into a blob (arrives with the backbone issue).
-    Export(Rest),
+    /// Convert a checkpoint (.pth, .pth.tar, .safetensors) into a model blob.
+    Export(ExportArgs),
     /// Train a model (arrives with the trainer).
     Train(Rest),
     /// Generate synthetic data (arrives with the trainer).
@@ -39,7 +44,10 @@ struct InfoArgs {
     /// Capacity: input points per cloud.
     #[arg(long, default_value_t = 20_000)]
     max_points: u32,
-    /// Capacity: points per cloud at levels 1.. (comma-separated; 0 = as the previous level).
+    /// Capacity: level s holds at most ⌈max-points / divisor^s⌉ points per cloud.
+    #[arg(long, default_value_t = 2)]
+    level_divisor: u32,
+    /// Capacity: points per cloud at levels 1.. (comma-separated; overrides the divisor rule).
     #[arg(long, value_delimiter = ',')]
     level_points: Vec<u32>,
     /// Capacity: skeleton points per cloud.
@@ -54,12 +62,49 @@ struct InfoArgs {
 }
 
 #[derive(Args)]
+#[command(group(ArgGroup::new("base").required(true).args(["preset", "config"])))]
+struct ExportArgs {
+    /// Checkpoint: PyTorch (.pth, .pth.tar; a state dict or {'model': state_dict, ...}) or
+    /// safetensors.
+    #[arg(long, value_name = "CKPT")]
+    from: PathBuf,
+    /// Preset for what the checkpoint's shapes cannot tell (GroupNorm groups, radii, heads,
+    /// neighbour limits, matching and registration parameters).
+    #[arg(long, value_name = "NAME", value_parser = preset_names())]
+    preset: Option<String>,
+    /// JSON model configuration instead of a preset.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Neighbour limits, one per stage (required with the KITTI presets, whose official limits
+    /// were never published).
+    #[arg(long, value_name = "A,B,...", value_delimiter = ',', num_args = 1..)]
+    neighbor_limits: Option<Vec<u16>>,
+    /// Stored element type.
+    #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
+    dtype: DtypeArg,
+    /// Output blob.
+    #[arg(short = 'o', long = "output", value_name = "MODEL.speal")]
+    output: PathBuf,
+}
+
+fn preset_names() -> PossibleValuesParser {
+    PossibleValuesParser::new(Preset::ALL.map(Preset::name))
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DtypeArg {
+    F32,
+    F16,
+}
+
+#[derive(Args)]
 struct Rest {
     #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
     args: Vec<String>,
 }
 
 const EXIT_FAILURE: u8 = 1;
+const EXIT_USAGE: u8 = 2;
 const EXIT_NOT_IMPLEMENTED: u8 = 3;
 
 fn main() -> ExitCode {
@@ -68,7 +113,7 @@ fn main() -> ExitCode {
         Command::Info(a) => run_info(a),
         Command::Register(_) => not_yet("register", "the registration issue (end-to-end register)"),
         Command::Eval(_) => not_yet("eval", "the registration issue (end-to-end register)"),
-        Command::Export(_) => not_yet("export", "the backbone issue (checkpoint import)"),
+        Command::Export(a) => run_export(a),
         Command::Train(_) => not_yet("train", "the trainer"),
         Command::Synth(_) => not_yet("synth", "the trainer"),
     }
@@ -79,8 +124,43 @@ fn not_yet(cmd: &str, issue: &str) -> ExitCode {
     ExitCode::from(EXIT_NOT_IMPLEMENTED)
 }
 
+fn run_export(a: ExportArgs) -> ExitCode {
+    let base = match (a.preset.as_deref().and_then(Preset::from_name), &a.config) {
+        (Some(p), _) => BaseConfig::Preset(p),
+        (None, Some(path)) => match BaseConfig::from_json_file(path) {
+            Ok(b) => b,
+            Err(e) => {
+                eprintln!("speal export: {e}");
+                return ExitCode::from(EXIT_FAILURE);
+            }
+        },
+        // clap requires exactly one of --preset (a known name) and --config.
+        (None, None) => return ExitCode::from(EXIT_USAGE),
+    };
+    let opts = ExportOptions {
+        checkpoint: a.from,
+        base,
+        neighbor_limits: a.neighbor_limits,
+        dtype: match a.dtype {
+            DtypeArg::F32 => DType::F32,
+            DtypeArg::F16 => DType::F16,
+        },
+        output: a.output,
+    };
+    match export::export(&opts) {
+        Ok(summary) => {
+            print!("{}", summary.report());
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("speal export: {e}");
+            ExitCode::from(EXIT_FAILURE)
+        }
+    }
+}
+
 fn run_info(a: InfoArgs) -> ExitCode {
-    let mut cap = Capacity::for_points(a.max_points);
+    let mut cap = Capacity::geometric(a.max_points, a.level_divisor);
     for (i, &n) in a.level_points.iter().enumerate() {
         if i + 1 >= cap.level_points.len() {
             eprintln!("speal info: --level-points has more entries than pyramid levels");

@@ -51,14 +51,19 @@ pub struct Npz {
 impl Npz {
     /// Loads every array of `path`.
     pub fn load(path: &Path) -> Npz {
-        let mut archive = npyz::npz::NpzArchive::open(path)
-            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let mut archive =
+            npyz::npz::NpzArchive::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let names: Vec<String> = archive.array_names().map(str::to_owned).collect();
         let mut arrays = BTreeMap::new();
         for name in names {
             let npy = archive.by_name(&name).unwrap().unwrap();
-            let shape = npy.shape().iter().map(|&d| d as usize).collect();
-            let descr = npy.dtype().descr().trim_matches(|c| c == '\'' || c == '"').to_owned();
+            let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
+            let fortran = npy.order() == npyz::Order::Fortran;
+            let descr = npy
+                .dtype()
+                .descr()
+                .trim_matches(|c| c == '\'' || c == '"')
+                .to_owned();
             let data = match descr.as_str() {
                 "<f4" => Data::F32(npy.into_vec::<f32>().unwrap()),
                 "<i8" => Data::I64(npy.into_vec::<i64>().unwrap()),
@@ -71,6 +76,14 @@ impl Npz {
                 ),
                 other => panic!("{name}: unsupported dtype {other}"),
             };
+            let data = if fortran {
+                match data {
+                    Data::F32(v) => Data::F32(c_order(&v, &shape)),
+                    Data::I64(v) => Data::I64(c_order(&v, &shape)),
+                }
+            } else {
+                data
+            };
             arrays.insert(name, Array { shape, data });
         }
         Npz { arrays }
@@ -82,6 +95,31 @@ impl Npz {
             .get(name)
             .unwrap_or_else(|| panic!("no array {name}"))
     }
+}
+
+/// Reorders column-major (Fortran) elements of `shape` into row-major order.
+fn c_order<T: Copy>(v: &[T], shape: &[usize]) -> Vec<T> {
+    let n = v.len();
+    let mut out = Vec::with_capacity(n);
+    let mut idx = vec![0usize; shape.len()];
+    for _ in 0..n {
+        // Fortran offset of the current row-major multi-index.
+        let mut off = 0;
+        let mut stride = 1;
+        for (d, &i) in idx.iter().enumerate() {
+            off += i * stride;
+            stride *= shape[d];
+        }
+        out.push(v[off]);
+        for d in (0..shape.len()).rev() {
+            idx[d] += 1;
+            if idx[d] < shape[d] {
+                break;
+            }
+            idx[d] = 0;
+        }
+    }
+    out
 }
 
 /// One golden case: its folder and its files.
@@ -137,16 +175,21 @@ impl GoldenPyramid {
         };
         for s in 0..num_stages {
             let p = inputs.get(&format!("points_{s}")).f32();
-            g.points.push(p.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect());
-            g.n_ref.push(inputs.get(&format!("lengths_{s}")).i64()[0] as usize);
+            g.points
+                .push(p.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect());
+            g.n_ref
+                .push(inputs.get(&format!("lengths_{s}")).i64()[0] as usize);
         }
         for s in 0..num_stages {
             let n = g.points[s].len();
-            g.neighbors.push(table(inputs.get(&format!("neighbors_{s}")), n));
+            g.neighbors
+                .push(table(inputs.get(&format!("neighbors_{s}")), n));
             if s + 1 < num_stages {
-                g.subsampling.push(table(inputs.get(&format!("subsampling_{s}")), n));
+                g.subsampling
+                    .push(table(inputs.get(&format!("subsampling_{s}")), n));
                 let up = g.points[s + 1].len();
-                g.upsampling.push(table(inputs.get(&format!("upsampling_{s}")), up));
+                g.upsampling
+                    .push(table(inputs.get(&format!("upsampling_{s}")), up));
             }
         }
         g

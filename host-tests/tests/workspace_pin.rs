@@ -1,27 +1,28 @@
 //! Pins the exact workspace bytes of every preset, so any growth shows up as a diff here.
 
 use speal_core::error::{Error, Resource};
-use speal_core::workspace::{self, Arena, Capacity, Workspace, workspace_bytes};
+use speal_core::workspace::{self, Capacity, Workspace, workspace_bytes};
 use speal_core::{ModelConfig, Preset};
 
-const CAP: Capacity = Capacity::for_points(20_000);
+const CAP: Capacity = Capacity::geometric(20_000, 2);
 // The size query is a `const fn`: firmware can size a static arena at compile time.
 const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(), &CAP);
 
 #[test]
 fn preset_workspace_bytes_are_pinned() {
     let pinned: &[(Preset, usize)] = &[
-        (Preset::GeoTransformerKitti, 96_720_000),
-        (Preset::GeoTransformer3DMatch, 55_280_000),
-        (Preset::SpealKitti, 96_720_000),
-        (Preset::GeoTransformerKittiSmall, 96_720_000),
-        (Preset::GeoTransformer3DMatchSmall, 55_280_000),
-        (Preset::SpealKittiSmall, 96_720_000),
+        // Pyramid 32 081 024 + backbone 211 051 008 (checked by hand for this entry).
+        (Preset::GeoTransformerKitti, 243_132_032),
+        (Preset::GeoTransformer3DMatch, 209_826_176),
+        (Preset::SpealKitti, 243_132_032),
+        (Preset::GeoTransformerKittiSmall, 85_083_776),
+        (Preset::GeoTransformer3DMatchSmall, 69_362_048),
+        (Preset::SpealKittiSmall, 85_083_776),
     ];
     for &(p, bytes) in pinned {
         assert_eq!(workspace_bytes(&p.config(), &CAP), bytes, "{}", p.name());
     }
-    assert_eq!(KITTI_BYTES, 96_720_000);
+    assert_eq!(KITTI_BYTES, 243_132_032);
     // A LiDAR-style capacity with per-level caps.
     let lidar = Capacity::for_points(20_000)
         .with_level(1, 8_000)
@@ -30,8 +31,39 @@ fn preset_workspace_bytes_are_pinned() {
         .with_level(4, 500);
     assert_eq!(
         workspace_bytes(&ModelConfig::geotransformer_kitti(), &lidar),
-        24_832_064
+        188_690_368
     );
+}
+
+/// The pyramid's regions by hand, KITTI at 20 000 points per cloud (40 000 stacked rows),
+/// limits [55, 52, 47, 43, 52]; every size is already a multiple of 64 except the last.
+#[test]
+fn pyramid_regions_are_pinned() {
+    const CAP: Capacity = Capacity::for_points(20_000);
+    let c = ModelConfig::geotransformer_kitti();
+    let rows = 40_000;
+    let mut want = vec![("input.points", rows * 12)];
+    want.extend([1, 2, 3, 4].map(|_| ("pyramid.points", rows * 12)));
+    want.extend([55, 52, 47, 43, 52].map(|l| ("pyramid.neighbors", rows * l * 4)));
+    want.extend([55, 52, 47, 43].map(|l| ("pyramid.subsampling", rows * l * 4)));
+    want.extend([47, 43, 52].map(|l| ("pyramid.upsampling", rows * l * 4)));
+    want.extend([
+        ("pyramid.scratch.keys", 20_000 * 8),
+        ("pyramid.scratch.queries", 20_000 * 8),
+        ("pyramid.scratch.points", 20_000 * 12),
+        // 2 × the largest limit (55) u64 candidates: 880 bytes, padded to 896.
+        ("pyramid.scratch.candidates", 2 * 55 * 8),
+    ]);
+    let got: Vec<_> = workspace::regions(&c, &CAP)
+        .take(speal_core::pyramid::build::region_count(&c))
+        .map(|r| (r.name, r.bytes))
+        .collect();
+    assert_eq!(got, want);
+    let end = workspace::region_offset(&c, &CAP, want.len());
+    let sum: usize = want.iter().map(|w| w.1.next_multiple_of(64)).sum();
+    assert_eq!(end, sum);
+    // Scratch: 160 000 + 160 000 + 240 000 + 896 = 560 896 bytes; 97 040 896 in all.
+    assert_eq!(sum, 97_040_896);
 }
 
 #[test]
@@ -57,8 +89,9 @@ fn arena_checks_size_and_alignment() {
     let c = Preset::GeoTransformer3DMatchSmall.config();
     let cap = Capacity::for_points(300);
     let need = workspace_bytes(&c, &cap);
-    let mut arena = Box::new(Arena::<1_000_000>::new());
-    assert!(need < 1_000_000);
+    let mut words = vec![0u64; need / 8 + 8];
+    let arena = Bytes(bytemuck::cast_slice_mut(&mut words));
+    let mut arena = arena;
     let mut ws = Workspace::new(&mut arena.as_mut_slice()[..need], &c, &cap).unwrap();
     assert!(ws.region_mut(0).is_some());
     let small = &mut arena.as_mut_slice()[..need - 1];
@@ -93,4 +126,13 @@ fn arena_checks_size_and_alignment() {
             capacity: 8
         })
     );
+}
+
+/// A byte arena borrowed from aligned words.
+struct Bytes<'a>(&'a mut [u8]);
+
+impl Bytes<'_> {
+    fn as_mut_slice(&mut self) -> &mut [u8] {
+        self.0
+    }
 }

@@ -9,6 +9,12 @@ use heapless::Vec;
 use crate::config::MAX_STAGES;
 use crate::input::Point;
 
+pub mod build;
+pub mod grid;
+pub mod radius;
+
+pub use build::build;
+
 /// A neighbour table: `rows × width` stacked support indices, nearest first, padded with
 /// `pad` (= the number of stacked support points).
 #[derive(Debug, Clone, Copy)]

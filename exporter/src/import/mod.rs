@@ -1,7 +1,23 @@
 //! Checkpoint import: state dicts from official GeoTransformer/SPEAL PyTorch checkpoints
 //! (`.pth`, `.pth.tar`), safetensors files and the trainer's own checkpoints.
+//!
+//! * [`read_checkpoint`] reads any of them into a [`StateDict`] (f32, dotted keys);
+//! * [`resolve_config`] builds the [`speal_core::ModelConfig`] of a checkpoint: widths from
+//!   its shapes, the rest from a preset or a configuration file ([`BaseConfig`]);
+//! * [`check_schema`] checks a state dict against a configuration's tensor schema, reporting
+//!   every missing, unexpected and mis-shaped key at once.
+
+pub mod infer;
+pub mod pth;
+pub mod validate;
 
 use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::Path;
+
+pub use infer::{BaseConfig, ConfigError, infer_config, is_kitti_layout, resolve_config};
+pub use pth::read_pth;
+pub use validate::{SchemaError, SchemaMismatch, ShapeMismatch, check_schema, expected_tensors};
 
 /// One tensor of a state dict: shape (PyTorch order) and row-major f32 values.
 #[derive(Debug, Clone, PartialEq)]
@@ -31,6 +47,21 @@ impl StateDict {
     pub fn get(&self, key: &str) -> Option<&TensorData> {
         self.tensors.get(key)
     }
+
+    /// Number of tensors.
+    pub fn len(&self) -> usize {
+        self.tensors.len()
+    }
+
+    /// Whether there are no tensors.
+    pub fn is_empty(&self) -> bool {
+        self.tensors.is_empty()
+    }
+
+    /// Scalars over all tensors.
+    pub fn numel(&self) -> usize {
+        self.tensors.values().map(TensorData::numel).sum()
+    }
 }
 
 /// Errors of checkpoint import.
@@ -52,10 +83,101 @@ pub enum ImportError {
         /// What is wrong.
         reason: String,
     },
+    /// No valid configuration could be built for the checkpoint.
+    #[error("{path}: {source}")]
+    Config {
+        /// Checkpoint path.
+        path: String,
+        /// Cause.
+        source: Box<ConfigError>,
+    },
+    /// The checkpoint does not match the configuration's tensor schema.
+    #[error("{path}: {source}")]
+    Schema {
+        /// Checkpoint path.
+        path: String,
+        /// Every problem found.
+        source: Box<SchemaError>,
+    },
+}
+
+/// Container format of a checkpoint file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CheckpointFormat {
+    /// `torch.save` output: zip (PyTorch ≥ 1.6, `.pth` / `.pth.tar`), legacy pickle or tar.
+    PyTorch,
+    /// A safetensors file.
+    Safetensors,
+}
+
+/// Whether the file name ends in `.safetensors`.
+fn named_safetensors(path: &Path) -> bool {
+    path.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("safetensors"))
+}
+
+/// Whether the file name looks like a PyTorch checkpoint (`.pth`, `.pt`, `.pth.tar`, `.tar`,
+/// `.ckpt`, `.bin`).
+fn named_pytorch(path: &Path) -> bool {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default();
+    [".pth", ".pt", ".pth.tar", ".tar", ".ckpt", ".bin"]
+        .iter()
+        .any(|e| name.ends_with(e))
+}
+
+/// Detects the container of `path` from its first bytes (zip, tar or pickle magic versus a
+/// safetensors JSON header), the file name deciding only the message when neither matches.
+pub fn detect_format(path: &Path) -> Result<CheckpointFormat, ImportError> {
+    let p = path.display().to_string();
+    let io = |source| ImportError::Io {
+        path: p.clone(),
+        source,
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    let len = file.metadata().map_err(io)?.len();
+    let mut head = Vec::with_capacity(512);
+    file.take(512).read_to_end(&mut head).map_err(io)?;
+    if head.starts_with(b"PK\x03\x04") || head.starts_with(b"PK\x05\x06") {
+        return Ok(CheckpointFormat::PyTorch);
+    }
+    if let Some(n) = head.first_chunk::<8>().map(|b| u64::from_le_bytes(*b))
+        && head.get(8) == Some(&b'{')
+        && n.checked_add(8).is_some_and(|end| end <= len)
+    {
+        return Ok(CheckpointFormat::Safetensors);
+    }
+    // Legacy pickle stream (protocol 2+ opens with PROTO 0x80) or a pre-0.1.10 tar archive.
+    if head.first() == Some(&0x80) || head.get(257..262) == Some(b"ustar") {
+        return Ok(CheckpointFormat::PyTorch);
+    }
+    let reason = if head.is_empty() {
+        "empty file, not a checkpoint".to_owned()
+    } else if named_safetensors(path) {
+        "not a safetensors file (no valid header)".to_owned()
+    } else if named_pytorch(path) {
+        "not a PyTorch checkpoint (no zip, tar or pickle header)".to_owned()
+    } else {
+        "not a checkpoint: expected a PyTorch checkpoint (.pth, .pth.tar) or a safetensors file"
+            .to_owned()
+    };
+    Err(ImportError::Format { path: p, reason })
+}
+
+/// Reads a checkpoint (`.pth`, `.pth.tar`, `.safetensors`; the content decides) into a state
+/// dict of f32 tensors. PyTorch checkpoints may be bare state dicts or trainer checkpoints
+/// (`{'model': state_dict, ...}`), see [`read_pth`].
+pub fn read_checkpoint(path: &Path) -> Result<StateDict, ImportError> {
+    match detect_format(path)? {
+        CheckpointFormat::PyTorch => read_pth(path),
+        CheckpointFormat::Safetensors => read_safetensors(path),
+    }
 }
 
 /// Reads every tensor of a safetensors file as f32 (f32, f16, bf16 and f64 are accepted).
-pub fn read_safetensors(path: &std::path::Path) -> Result<StateDict, ImportError> {
+pub fn read_safetensors(path: &Path) -> Result<StateDict, ImportError> {
     use safetensors::{Dtype, SafeTensors};
     let p = path.display().to_string();
     let bytes = std::fs::read(path).map_err(|source| ImportError::Io {
@@ -66,7 +188,8 @@ pub fn read_safetensors(path: &std::path::Path) -> Result<StateDict, ImportError
         path: p.clone(),
         reason,
     };
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| format(e.to_string()))?;
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| format(format!("not a readable safetensors file: {e}")))?;
     let mut tensors = BTreeMap::new();
     for (name, view) in st.tensors() {
         let data = view.data();
@@ -87,11 +210,17 @@ pub fn read_safetensors(path: &std::path::Path) -> Result<StateDict, ImportError
                 .chunks_exact(2)
                 .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
                 .collect(),
-            other => return Err(format(format!("tensor {name}: unsupported dtype {other:?}"))),
+            other => {
+                return Err(format(format!(
+                    "tensor {name}: unsupported dtype {other:?}"
+                )));
+            }
         };
         let shape = view.shape().to_vec();
         if shape.iter().product::<usize>() != values.len() {
-            return Err(format(format!("tensor {name}: data does not match its shape")));
+            return Err(format(format!(
+                "tensor {name}: data does not match its shape"
+            )));
         }
         tensors.insert(name, TensorData { shape, values });
     }

@@ -1,0 +1,174 @@
+//! General matrix product `C ← α·A·B + β·C` on strided f32 views.
+//!
+//! The kernel is `matrixmultiply::sgemm` (packed, cache-blocked, SIMD where the target has it;
+//! with the `std` feature it picks AVX2/FMA at run time). It takes raw pointers, so this is the
+//! second module of the engine allowed `unsafe` (after the C ABI): every view is bounds-checked
+//! when it is built, and the call below only passes pointers of views that were checked.
+#![allow(unsafe_code)]
+
+/// A read-only strided matrix view: element (i, j) is `data[i·rs + j·cs]`.
+#[derive(Debug, Clone, Copy)]
+pub struct MatRef<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+/// A mutable strided matrix view.
+#[derive(Debug)]
+pub struct MatMut<'a> {
+    data: &'a mut [f32],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+/// Whether every element of a rows × cols view with strides (rs, cs) lies in `len`.
+fn fits(len: usize, rows: usize, cols: usize, rs: usize, cs: usize) -> bool {
+    if rows == 0 || cols == 0 {
+        return true;
+    }
+    let last = (rows - 1)
+        .checked_mul(rs)
+        .and_then(|a| (cols - 1).checked_mul(cs).and_then(|b| a.checked_add(b)));
+    matches!(last, Some(l) if l < len) && rs <= isize::MAX as usize && cs <= isize::MAX as usize
+}
+
+impl<'a> MatRef<'a> {
+    /// A strided view; `None` when an element would fall outside `data`.
+    pub fn new(data: &'a [f32], rows: usize, cols: usize, rs: usize, cs: usize) -> Option<Self> {
+        fits(data.len(), rows, cols, rs, cs).then_some(MatRef {
+            data,
+            rows,
+            cols,
+            rs,
+            cs,
+        })
+    }
+
+    /// A row-major `rows × cols` view of `data[..rows·cols]`.
+    pub fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Option<Self> {
+        Self::new(data, rows, cols, cols, 1)
+    }
+
+    /// The transpose (no copy).
+    pub fn t(self) -> Self {
+        MatRef {
+            data: self.data,
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+        }
+    }
+
+    /// Rows.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Columns.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+}
+
+impl<'a> MatMut<'a> {
+    /// A strided mutable view; `None` when an element would fall outside `data`.
+    pub fn new(
+        data: &'a mut [f32],
+        rows: usize,
+        cols: usize,
+        rs: usize,
+        cs: usize,
+    ) -> Option<Self> {
+        fits(data.len(), rows, cols, rs, cs).then_some(MatMut {
+            data,
+            rows,
+            cols,
+            rs,
+            cs,
+        })
+    }
+
+    /// A row-major `rows × cols` view of `data[..rows·cols]`.
+    pub fn row_major(data: &'a mut [f32], rows: usize, cols: usize) -> Option<Self> {
+        Self::new(data, rows, cols, cols, 1)
+    }
+}
+
+/// `c ← alpha·a·b + beta·c`; `false` (and nothing computed) when the shapes disagree.
+/// With `beta = 0`, `c` is overwritten (NaNs in it are not propagated).
+pub fn gemm(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: &mut MatMut<'_>) -> bool {
+    if a.cols != b.rows || a.rows != c.rows || b.cols != c.cols {
+        return false;
+    }
+    if c.rows == 0 || c.cols == 0 {
+        return true;
+    }
+    if a.cols == 0 {
+        for i in 0..c.rows {
+            for j in 0..c.cols {
+                let x = &mut c.data[i * c.rs + j * c.cs];
+                *x = if beta == 0.0 { 0.0 } else { beta * *x };
+            }
+        }
+        return true;
+    }
+    // SAFETY: all three views were bounds-checked at construction (`fits`): every index
+    // i·rs + j·cs for i < rows, j < cols lies inside its slice, strides fit in isize, and `c`
+    // is borrowed mutably, so it aliases neither `a` nor `b`.
+    unsafe {
+        matrixmultiply::sgemm(
+            a.rows,
+            a.cols,
+            b.cols,
+            alpha,
+            a.data.as_ptr(),
+            a.rs as isize,
+            a.cs as isize,
+            b.data.as_ptr(),
+            b.rs as isize,
+            b.cs as isize,
+            beta,
+            c.data.as_mut_ptr(),
+            c.rs as isize,
+            c.cs as isize,
+        );
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_product_with_transpose_and_strides() {
+        let a = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]; // 2×3
+        let w = [1.0, 0.0, 1.0, 0.0, 1.0, 1.0]; // 2×3, used transposed (3×2)
+        let mut c = [10.0; 4];
+        let ok = gemm(
+            1.0,
+            MatRef::row_major(&a, 2, 3).unwrap(),
+            MatRef::row_major(&w, 2, 3).unwrap().t(),
+            1.0,
+            &mut MatMut::row_major(&mut c, 2, 2).unwrap(),
+        );
+        assert!(ok);
+        assert_eq!(c, [14.0, 15.0, 20.0, 21.0]);
+        assert!(MatRef::row_major(&a, 3, 3).is_none());
+        let mut c2 = [0.0; 4];
+        let bad = gemm(
+            1.0,
+            MatRef::row_major(&a, 2, 3).unwrap(),
+            MatRef::row_major(&w, 2, 3).unwrap(),
+            0.0,
+            &mut MatMut::row_major(&mut c2, 2, 2).unwrap(),
+        );
+        assert!(!bad);
+    }
+}

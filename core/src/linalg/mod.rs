@@ -1,0 +1,5 @@
+//! Dense linear algebra on row-major f32 slices.
+
+pub mod gemm;
+
+pub use gemm::{MatMut, MatRef, gemm};

@@ -1,0 +1,133 @@
+//! Reference model in burn: the KPConv-FPN backbone (facts §2–§3), trainable.
+//!
+//! Everything here is written against burn's device-dispatched tensors, so one model runs on any
+//! backend the `burn` dependency enables: [`plain_device`] for inference and validation,
+//! [`autodiff_device`] for training. A forward pass on the autodiff device records a graph that is
+//! only released by a backward pass, so inference belongs on the plain device (use
+//! [`burn::module::Module::valid`] to move a trained model there).
+//!
+//! Trainable tensors are burn [`Param`]s; the KPConv `kernel_points` are plain constant tensors
+//! (facts §8 item 1: loaded from the checkpoint, never trained or regenerated).
+//!
+//! Weights load strictly from a [`StateDict`] under the official state-dict keys (facts §7, the
+//! same names as [`speal_core::model::schema::for_each_tensor`]).
+
+/// The burn crate this module is built on (the pinned version), for callers' tensor types.
+pub use burn;
+
+mod backbone;
+mod blocks;
+mod kpconv;
+mod pyramid;
+
+pub use backbone::{Backbone, BackboneOutput};
+pub use blocks::{
+    ConvBlock, GroupNorm, Linear, ResidualBlock, UnaryBlock, max_pool, nearest_upsample, sum_rows,
+};
+pub use kpconv::KpConv;
+pub use pyramid::PyramidTensors;
+
+use burn::module::Param;
+use burn::tensor::{Device, Tensor, TensorData};
+use speal_core::model::schema::{Scope, TensorKey};
+
+use crate::import::StateDict;
+
+/// LeakyReLU slope of every backbone activation (facts §3.1, §8 item 11).
+pub const LEAKY_SLOPE: f64 = 0.1;
+/// GroupNorm epsilon (facts §3.1).
+pub const GROUP_NORM_EPS: f64 = 1e-5;
+
+/// The CPU backend for inference and validation (burn's pure-Rust Flex backend).
+pub fn plain_device() -> Device {
+    Device::flex()
+}
+
+/// The same backend with autodiff, for training.
+pub fn autodiff_device() -> Device {
+    Device::flex().autodiff()
+}
+
+/// Errors of building the reference model or its inputs.
+#[derive(Debug, thiserror::Error)]
+pub enum ReferenceError {
+    /// The state dict has no tensor under this key.
+    #[error("missing tensor {0}")]
+    Missing(String),
+    /// The tensor's shape differs from the one the configuration implies.
+    #[error("tensor {key}: shape {found:?}, expected {expected:?}")]
+    Shape {
+        /// Key.
+        key: String,
+        /// Shape the configuration implies.
+        expected: Vec<usize>,
+        /// Shape in the state dict.
+        found: Vec<usize>,
+    },
+    /// The configuration is invalid.
+    #[error("configuration: {0}")]
+    Config(speal_core::Error),
+    /// The pyramid does not fit the configuration or is inconsistent.
+    #[error("pyramid: {0}")]
+    Pyramid(String),
+}
+
+/// Result of this module.
+pub type Result<T> = std::result::Result<T, ReferenceError>;
+
+/// Strict reader of state-dict tensors onto a device.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Loader<'a> {
+    pub(crate) state: &'a StateDict,
+    pub(crate) device: &'a Device,
+}
+
+impl Loader<'_> {
+    /// The values of `scope.local`, checked against `shape`.
+    fn data<const D: usize>(
+        &self,
+        scope: Scope,
+        local: &'static str,
+        shape: [usize; D],
+    ) -> Result<TensorData> {
+        let key = TensorKey::new(scope, local).to_string();
+        let t = self
+            .state
+            .get(&key)
+            .ok_or_else(|| ReferenceError::Missing(key.clone()))?;
+        if t.shape != shape || t.values.len() != t.numel() {
+            return Err(ReferenceError::Shape {
+                key,
+                expected: shape.to_vec(),
+                found: t.shape.clone(),
+            });
+        }
+        Ok(TensorData::new(t.values.clone(), shape))
+    }
+
+    /// A trainable parameter.
+    pub(crate) fn param<const D: usize>(
+        &self,
+        scope: Scope,
+        local: &'static str,
+        shape: [usize; D],
+    ) -> Result<Param<Tensor<D>>> {
+        Ok(Param::from_data(
+            self.data(scope, local, shape)?,
+            self.device,
+        ))
+    }
+
+    /// A constant (buffer).
+    pub(crate) fn constant<const D: usize>(
+        &self,
+        scope: Scope,
+        local: &'static str,
+        shape: [usize; D],
+    ) -> Result<Tensor<D>> {
+        Ok(Tensor::from_data(
+            self.data(scope, local, shape)?,
+            self.device,
+        ))
+    }
+}
