@@ -1,10 +1,13 @@
 //! General matrix product `C ← α·A·B + β·C` on strided f32 views.
 //!
-//! The kernel is `matrixmultiply::sgemm` (packed, cache-blocked, SIMD where the target has it;
-//! with the `std` feature it picks AVX2/FMA at run time). It takes raw pointers, so this is the
-//! second module of the engine allowed `unsafe` (after the C ABI): every view is bounds-checked
-//! when it is built, and the call below only passes pointers of views that were checked.
-#![allow(unsafe_code)]
+//! Two kernels behind one safe entry point:
+//! * without `std` (firmware): [`gemm_portable`], safe Rust, heap-free, row-blocked so that the
+//!   innermost loop runs over contiguous output columns;
+//! * with `std` (host): `matrixmultiply::sgemm` (packed, cache-blocked, AVX2/AVX-512 FMA picked
+//!   at run time). It takes raw pointers and allocates its packing buffers on the heap, so it is
+//!   a host-only choice. This is the second module allowed `unsafe` (after the C ABI): every
+//!   view is bounds-checked when it is built, and the call only passes pointers of checked views.
+#![cfg_attr(feature = "std", allow(unsafe_code))]
 
 /// A read-only strided matrix view: element (i, j) is `data[i·rs + j·cs]`.
 #[derive(Debug, Clone, Copy)]
@@ -118,6 +121,12 @@ pub fn gemm(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: &mut MatMut<
         }
         return true;
     }
+    run(alpha, &a, &b, beta, c);
+    true
+}
+
+#[cfg(feature = "std")]
+fn run(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: &mut MatMut<'_>) {
     // SAFETY: all three views were bounds-checked at construction (`fits`): every index
     // i·rs + j·cs for i < rows, j < cols lies inside its slice, strides fit in isize, and `c`
     // is borrowed mutably, so it aliases neither `a` nor `b`.
@@ -139,7 +148,40 @@ pub fn gemm(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: &mut MatMut<
             c.cs as isize,
         );
     }
-    true
+}
+
+#[cfg(not(feature = "std"))]
+fn run(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: &mut MatMut<'_>) {
+    gemm_portable(alpha, a, b, beta, c);
+}
+
+/// The heap-free kernel: `c ← alpha·a·b + beta·c` for views whose shapes agree (checked by
+/// [`gemm`]). Blocks of `KB` inner indices keep a panel of `b` in cache while each row of `c`
+/// is updated column-contiguously.
+pub fn gemm_portable(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: &mut MatMut<'_>) {
+    const KB: usize = 64;
+    for i in 0..c.rows {
+        for j in 0..c.cols {
+            let x = &mut c.data[i * c.rs + j * c.cs];
+            *x = if beta == 0.0 { 0.0 } else { beta * *x };
+        }
+    }
+    let mut p0 = 0;
+    while p0 < a.cols {
+        let p1 = (p0 + KB).min(a.cols);
+        for i in 0..c.rows {
+            for p in p0..p1 {
+                let av = alpha * a.data[i * a.rs + p * a.cs];
+                if av == 0.0 {
+                    continue;
+                }
+                for j in 0..c.cols {
+                    c.data[i * c.rs + j * c.cs] += av * b.data[p * b.rs + j * b.cs];
+                }
+            }
+        }
+        p0 = p1;
+    }
 }
 
 #[cfg(test)]
@@ -170,5 +212,33 @@ mod tests {
             &mut MatMut::row_major(&mut c2, 2, 2).unwrap(),
         );
         assert!(!bad);
+    }
+
+    #[test]
+    fn portable_kernel_matches_the_entry_point() {
+        let (m, k, n) = (7, 130, 9);
+        let a: [f32; 7 * 130] = core::array::from_fn(|i| ((i * 37 % 101) as f32 - 50.0) / 17.0);
+        let b: [f32; 130 * 9] = core::array::from_fn(|i| ((i * 53 % 97) as f32 - 48.0) / 13.0);
+        let mut c1 = [0.5f32; 7 * 9];
+        let mut c2 = c1;
+        let av = MatRef::row_major(&a, m, k).unwrap();
+        let bv = MatRef::row_major(&b, k, n).unwrap();
+        assert!(gemm(
+            2.0,
+            av,
+            bv,
+            1.0,
+            &mut MatMut::row_major(&mut c1, m, n).unwrap()
+        ));
+        gemm_portable(
+            2.0,
+            &av,
+            &bv,
+            1.0,
+            &mut MatMut::row_major(&mut c2, m, n).unwrap(),
+        );
+        for (x, y) in c1.iter().zip(&c2) {
+            assert!((x - y).abs() <= 1e-4 * y.abs().max(1.0), "{x} vs {y}");
+        }
     }
 }
