@@ -38,7 +38,7 @@ fn info_reports_config_tensors_and_workspace() {
         "{stdout}{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let cap = Capacity::for_points(5000)
+    let cap = Capacity::geometric(5000, 2)
         .with_level(1, 2000)
         .with_level(2, 800);
     let ws = workspace_bytes(&config, &cap);
@@ -62,7 +62,7 @@ fn info_reports_config_tensors_and_workspace() {
         "{h}"
     );
     assert!(
-        h.contains("#define SPEAL_CAPACITY_LEVEL3_POINTS 800u"),
+        h.contains("#define SPEAL_CAPACITY_LEVEL3_POINTS 625u"),
         "{h}"
     );
 }
