@@ -74,6 +74,9 @@
 // Null pointer argument.
 #define SPEAL_ERR_NULL_ARGUMENT 30
 
+// Internal consistency check failed (a bug, not an input problem).
+#define SPEAL_ERR_INTERNAL 99
+
 // An opened model, placed in caller storage by `speal_model_open`. Opaque to C.
 typedef struct SpealModel SpealModel;
 
