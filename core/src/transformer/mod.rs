@@ -1,3 +1,4 @@
 //! Skeleton-Aware Geometric Transformer (facts §4, spec §3).
 
+pub mod geometry;
 pub mod params;
