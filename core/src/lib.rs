@@ -27,6 +27,7 @@ pub mod error;
 pub mod input;
 pub mod linalg;
 pub mod model;
+pub mod nn;
 pub mod pyramid;
 pub mod skeleton;
 pub mod tensor;

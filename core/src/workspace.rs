@@ -224,13 +224,41 @@ pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Re
         1 => ("pyramid.scratch.queries", n * 8),
         2 => ("pyramid.scratch.points", n * 3 * F32),
         3 => ("pyramid.scratch.candidates", 2 * max_limit(config) * 8),
-        _ => return crate::backbone::plan::region(config, cap, i - 4),
+        _ => return stage_region(config, cap, i - 4),
     };
     Some(Region {
         name: scratch.0,
         level: None,
         bytes: scratch.1,
     })
+}
+
+/// Number of regions a stage plan lists (`const`: function pointers cannot be called there).
+macro_rules! region_count {
+    ($plan:path, $config:expr, $cap:expr) => {{
+        let mut n = 0;
+        while $plan($config, $cap, n).is_some() {
+            n += 1;
+        }
+        n
+    }};
+}
+
+/// Region `i` of the stages after the pyramid, in pipeline order: backbone, skeleton,
+/// transformer.
+const fn stage_region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
+    let mut i = i;
+    let n = region_count!(crate::backbone::plan::region, config, cap);
+    if i < n {
+        return crate::backbone::plan::region(config, cap, i);
+    }
+    i -= n;
+    let n = region_count!(crate::skeleton::plan::region, config, cap);
+    if i < n {
+        return crate::skeleton::plan::region(config, cap, i);
+    }
+    i -= n;
+    crate::transformer::plan::region(config, cap, i)
 }
 
 /// The largest neighbour limit over the stages.

@@ -14,13 +14,26 @@ pub fn sq_norms(points: &[Point], out: &mut [f32]) {
 }
 
 /// GeoTransformer's pairwise distance, the *expanded* formula
-/// `sqrt(max(‖a‖² − 2a·b + ‖b‖², 0))` (facts §4.2, §8 item 22): not exactly 0 on the diagonal.
+/// `sqrt(max((‖a‖² − 2a·b) + ‖b‖², 0))` (facts §4.2, §8 item 22): not exactly 0 on the diagonal.
 /// `aa`, `bb` are the squared norms from [`sq_norms`].
+///
+/// The official `a·b` comes from a matrix product whose kernel accumulates with fused
+/// multiply-adds, `fma(a₂, b₂, fma(a₁, b₁, a₀b₀))`; this is reproduced (through an exact f64
+/// product), because on the diagonal the result is pure cancellation noise — centimetres at
+/// KITTI scales — that enters the embedding directly. Checked against the stored official
+/// embedding rows.
 #[inline]
 pub fn expanded_distance(a: &Point, b: &Point, aa: f32, bb: f32) -> f32 {
-    let dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let dot = fma(a[2], b[2], fma(a[1], b[1], a[0] * b[0]));
     let sq = (aa - 2.0 * dot) + bb;
     libm::sqrtf(if sq > 0.0 { sq } else { 0.0 })
+}
+
+/// `x·y + z` rounded once to f32 (the product is exact in f64; the sum rounds to f64 first,
+/// which differs from a true fused operation only in rare double-rounding cases).
+#[inline]
+fn fma(x: f32, y: f32, z: f32) -> f32 {
+    (x as f64 * y as f64 + z as f64) as f32
 }
 
 /// Euclidean distance by direct differences.
@@ -53,7 +66,9 @@ pub fn sin_cos_terms(r: &Point, a: &Point) -> (f32, f32) {
         r[0] * a[1] - r[1] * a[0],
     ];
     let sin = libm::sqrtf(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]);
-    let cos = r[0] * a[0] + r[1] * a[1] + r[2] * a[2];
+    // A sum reduction starts from +0, so a dot product of (signed) zeros is +0, never −0:
+    // atan2(0, −0) would be π instead of the angle 0 the official code gets for j = i.
+    let cos = 0.0 + r[0] * a[0] + r[1] * a[1] + r[2] * a[2];
     (sin, cos)
 }
 
@@ -193,6 +208,7 @@ mod tests {
         assert_eq!(angle(&[1.0, 0.0, 0.0], &[0.0; 3]), 0.0);
         let a = angle(&[1.0, 0.0, 0.0], &[-2.0, 0.0, 0.0]);
         assert!((a - core::f32::consts::PI).abs() < 1e-6);
+        assert_eq!(angle(&[-1.0, -2.0, -3.0], &[0.0; 3]), 0.0, "−0 dot is +0");
         let a = angle(&[1.0, 0.0, 0.0], &[0.0, 3.0, 0.0]);
         assert!((a - core::f32::consts::FRAC_PI_2).abs() < 1e-6);
     }

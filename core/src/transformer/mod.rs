@@ -1,4 +1,15 @@
-//! Skeleton-Aware Geometric Transformer (facts §4, spec §3).
+//! Skeleton-Aware Geometric Transformer (facts §4, spec §3), streaming (spec §3.6).
+//!
+//! [`forward`] runs the blocks on both clouds' tokens `[superpoints; skeleton points]`:
+//! structure embeddings row by row ([`embedding`]), self and cross attention ([`attention`]),
+//! `out_proj` and L2 normalisation. With `num_skeleton = 0` it is GeoTransformer's transformer.
 
+pub mod attention;
+pub mod embedding;
+pub mod forward;
 pub mod geometry;
 pub mod params;
+pub mod plan;
+
+pub use embedding::EmbeddingMode;
+pub use forward::{CloudFeatures, CloudInput, Observed, check_superpoints, forward};

@@ -1,0 +1,60 @@
+//! Workspace regions of the Skeleton Extraction Module (exact sizes; empty without a skeleton).
+
+use crate::backbone::plan::WIDEN_COLS;
+use crate::config::ModelConfig;
+use crate::workspace::{Capacity, Region};
+
+const F32: usize = 4;
+
+const fn max(a: usize, b: usize) -> usize {
+    if a > b { a } else { b }
+}
+
+/// The `i`-th SEM region, or `None` past the last. Order is the order
+/// [`crate::skeleton::extract`] takes them in.
+pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
+    let ns = c.skeleton.num_skeleton as usize;
+    let on = ns > 0;
+    let n = if on { cap.superpoints(c) as usize } else { 0 };
+    let ch = if on { c.coarse_channels() } else { 0 };
+    let h1 = c.skeleton.mlp_hidden[0] as usize;
+    let h2 = c.skeleton.mlp_hidden[1] as usize;
+    let list: [(&'static str, usize); 8] = [
+        ("skeleton.points", 2 * ns * 3 * F32),
+        ("skeleton.radii", 2 * ns * F32),
+        ("skeleton.feats", 2 * ns * ch * F32),
+        ("skeleton.hidden1", n * h1 * F32),
+        ("skeleton.hidden2", n * h2 * F32),
+        ("skeleton.weights", n * ns * F32),
+        ("skeleton.distances", n * F32),
+        (
+            "skeleton.widen",
+            if on {
+                WIDEN_COLS * max(ch, max(h1, h2)) * F32
+            } else {
+                0
+            },
+        ),
+    ];
+    if i < list.len() {
+        Some(Region {
+            name: list[i].0,
+            level: None,
+            bytes: list[i].1,
+        })
+    } else {
+        None
+    }
+}
+
+/// Bytes of all SEM regions, each padded to [`crate::workspace::REGION_ALIGN`].
+pub const fn bytes(c: &ModelConfig, cap: &Capacity) -> usize {
+    let a = crate::workspace::REGION_ALIGN;
+    let mut total = 0;
+    let mut i = 0;
+    while let Some(reg) = region(c, cap, i) {
+        total += reg.bytes.div_ceil(a) * a;
+        i += 1;
+    }
+    total
+}

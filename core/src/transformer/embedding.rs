@@ -1,0 +1,664 @@
+//! Structure embeddings, one query row at a time (facts §4.2, spec §3.1–3.2, §3.6).
+//!
+//! For query token `i` the engine needs `r^p_ij` (GSE) and `r^s_ij` (skeleton-aware) for every
+//! key `j`: an `L × d` row each, never the `L × L × d` tensor. Every entry is a projection of the
+//! sinusoidal encoding of one scalar (a distance, an angle, a distance difference), so there are
+//! two ways to produce a row:
+//!
+//! * [`EmbeddingMode::Exact`]: evaluate `PE` with `sin`/`cos` and project it with the layer's
+//!   weights, as the official code does (a matrix product per row).
+//! * [`EmbeddingMode::Tabulated`]: `proj(PE(x))` (bias included) is tabulated once per forward
+//!   pass on a uniform grid over the range the input needs, and rows are read from the tables
+//!   by linear interpolation. The reduction over angular neighbours (max or mean) is applied to
+//!   the interpolated projections, exactly where the official code applies it. The
+//!   interpolation error of a smooth `f` on a grid of step `h` is at most `h²/8 · max|f''|`; the
+//!   tables have [`DISTANCE_TABLE_ENTRIES`] and [`ANGLE_TABLE_ENTRIES`] entries, and the
+//!   resulting error on the final features is measured by the golden and property tests.
+
+use crate::config::{ModelConfig, Reduction};
+use crate::error::{Error, Result};
+use crate::input::Point;
+use crate::linalg::dense::linear;
+use crate::model::layers::Linear;
+use crate::transformer::geometry::{
+    angle, angle_factor, angle_neighbors, expanded_distance, positional_encoding,
+    skeleton_neighbors, sq_norms, sub,
+};
+use crate::transformer::params::TransformerWeights;
+
+/// Entries of each distance table (GSE distances and skeleton distance differences).
+pub const DISTANCE_TABLE_ENTRIES: usize = 4096;
+/// Entries of each angle table (angles span `[0, 180° / σ_a]`).
+pub const ANGLE_TABLE_ENTRIES: usize = 1024;
+/// Rows of `PE` encoded at a time while a table is built.
+pub const TABLE_CHUNK: usize = 64;
+/// Tables of a skeleton model: GSE distance and angle, skeleton distance and angle.
+pub const TABLES_WITH_SKELETON: usize = 4;
+
+/// How the engine evaluates structure embeddings (spec §3.6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[repr(u8)]
+pub enum EmbeddingMode {
+    /// `sin`/`cos` and a matrix product per query row: the official computation, slow.
+    Exact = 0,
+    /// Interpolated projection tables built once per forward pass: fast, with an error well
+    /// under 1e-4 on the final features (module docs).
+    #[default]
+    Tabulated = 1,
+}
+
+/// Per-token geometry of one cloud, computed once per forward pass (O(L) memory).
+#[derive(Debug)]
+pub struct TokenGeometry<'w> {
+    /// Token positions `Y = [P̂; S]` (L).
+    pub tokens: &'w [Point],
+    /// Superpoints among them (the first rows).
+    pub superpoints: usize,
+    /// `‖y‖²` per token (expanded distances).
+    pub sq: &'w [f32],
+    /// Angular reference neighbours, `L × angle_k` (facts §4.2).
+    pub angle_knn: &'w [u32],
+    /// Skeleton neighbours `K_j`, `L × k_s` indices into the skeleton points (spec §3.2).
+    pub skel_knn: &'w [u32],
+    /// `ρ_j = Σ_{s∈K_j} ‖s − y_j‖` per token (spec §3.2).
+    pub rho: &'w [f32],
+}
+
+/// Buffers of [`TokenGeometry::build`].
+#[derive(Debug)]
+pub struct GeometryBuffers<'w> {
+    /// `L` squared norms.
+    pub sq: &'w mut [f32],
+    /// `L × angle_k`.
+    pub angle_knn: &'w mut [u32],
+    /// `L × k_s`.
+    pub skel_knn: &'w mut [u32],
+    /// `L`.
+    pub rho: &'w mut [f32],
+}
+
+impl<'w> TokenGeometry<'w> {
+    /// Computes the neighbour structure of `tokens` (the first `superpoints` are superpoints,
+    /// the rest skeleton points). `select` is scratch of `max(angle_k + 1, k_s)` indices and
+    /// keys.
+    pub fn build(
+        config: &ModelConfig,
+        tokens: &'w [Point],
+        superpoints: usize,
+        b: GeometryBuffers<'w>,
+        select: (&mut [u32], &mut [f32]),
+    ) -> Result<Self> {
+        let l = tokens.len();
+        let k = config.transformer.angle_k as usize;
+        let ks = if config.has_skeleton() {
+            config.skeleton.k_s as usize
+        } else {
+            0
+        };
+        let sq = b.sq.get_mut(..l).ok_or(Error::Internal)?;
+        sq_norms(tokens, sq);
+        let knn = b.angle_knn.get_mut(..l * k).ok_or(Error::Internal)?;
+        let (idx, keys) = select;
+        for (i, out) in knn.chunks_exact_mut(k).enumerate() {
+            if !angle_neighbors(tokens, sq, i, out, (&mut *idx, &mut *keys)) {
+                return Err(Error::Internal);
+            }
+        }
+        let skel = b.skel_knn.get_mut(..l * ks).ok_or(Error::Internal)?;
+        let rho = b.rho.get_mut(..l).ok_or(Error::Internal)?;
+        if ks > 0 {
+            let skeleton = &tokens[superpoints..];
+            for (j, (out, r)) in skel.chunks_exact_mut(ks).zip(rho.iter_mut()).enumerate() {
+                let exclude = j.checked_sub(superpoints);
+                *r = skeleton_neighbors(&tokens[j], skeleton, exclude, out, &mut *keys)
+                    .ok_or(Error::Internal)?;
+            }
+        } else {
+            rho.fill(0.0);
+        }
+        Ok(TokenGeometry {
+            tokens,
+            superpoints,
+            sq,
+            angle_knn: knn,
+            skel_knn: skel,
+            rho,
+        })
+    }
+
+    /// Number of tokens L.
+    pub fn len(&self) -> usize {
+        self.tokens.len()
+    }
+
+    /// Whether there are no tokens.
+    pub fn is_empty(&self) -> bool {
+        self.tokens.is_empty()
+    }
+
+    /// Half the diagonal of the tokens' bounding box, doubled: an upper bound of every
+    /// pairwise distance.
+    fn diameter(&self) -> f32 {
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        for p in self.tokens {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        let d = sub(&hi, &lo);
+        libm::sqrtf(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    }
+
+    /// `max ρ − min ρ`.
+    fn rho_span(&self) -> f32 {
+        let (lo, hi) = self
+            .rho
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &r| {
+                (a.min(r), b.max(r))
+            });
+        if hi >= lo { hi - lo } else { 0.0 }
+    }
+}
+
+/// Scalar parameters of the embeddings.
+#[derive(Debug, Clone, Copy)]
+struct Scales {
+    sigma_d: f32,
+    factor_a: f32,
+    sigma_sd: f32,
+    factor_sa: f32,
+    k: usize,
+    ks: usize,
+    mean_a: bool,
+}
+
+impl Scales {
+    fn new(config: &ModelConfig) -> Self {
+        let t = &config.transformer;
+        let s = &config.skeleton;
+        Scales {
+            sigma_d: t.sigma_d,
+            factor_a: angle_factor(t.sigma_a),
+            sigma_sd: s.sigma_d,
+            factor_sa: angle_factor(s.sigma_a),
+            k: t.angle_k as usize,
+            ks: if config.has_skeleton() {
+                s.k_s as usize
+            } else {
+                0
+            },
+            mean_a: t.reduction_a == Reduction::Mean,
+        }
+    }
+
+    /// Scalars per key in a row: `ρ, θ_1..θ_k` and, with a skeleton, `Δρ, θ^s_1..θ^s_ks`.
+    fn stride(&self) -> usize {
+        1 + self.k + if self.ks > 0 { 1 + self.ks } else { 0 }
+    }
+}
+
+/// Writes the embedding scalars of query `i` against every key `j` into `out` (`L × stride`):
+/// `ρ_ij = D_ij / σ_d` (expanded distance), `θ_ijm` (angle at `y_i` between its m-th
+/// reference neighbour and `y_j`, in units of σ_a), and with a skeleton
+/// `Δρ_ij = (ρ_i − ρ_j) / σ^s_d` and `θ^s_ijx` (angle at `y_j` between its x-th skeleton
+/// neighbour and `y_i`, in units of σ^s_a).
+fn row_scalars(geo: &TokenGeometry<'_>, sc: &Scales, i: usize, out: &mut [f32]) -> Result<()> {
+    let l = geo.len();
+    let st = sc.stride();
+    let out = out.get_mut(..l * st).ok_or(Error::Internal)?;
+    let yi = &geo.tokens[i];
+    let sqi = geo.sq[i];
+    let mut refs = [[0.0f32; 3]; 256];
+    let knn = &geo.angle_knn[i * sc.k..(i + 1) * sc.k];
+    for (r, &n) in refs.iter_mut().zip(knn) {
+        *r = sub(&geo.tokens[n as usize], yi);
+    }
+    let skeleton = &geo.tokens[geo.superpoints..];
+    for (j, row) in out.chunks_exact_mut(st).enumerate() {
+        let yj = &geo.tokens[j];
+        row[0] = expanded_distance(yi, yj, sqi, geo.sq[j]) / sc.sigma_d;
+        let a = sub(yj, yi);
+        for m in 0..sc.k {
+            row[1 + m] = angle(&refs[m], &a) * sc.factor_a;
+        }
+        if sc.ks > 0 {
+            let base = 1 + sc.k;
+            row[base] = (geo.rho[i] - geo.rho[j]) / sc.sigma_sd;
+            let b = sub(yi, yj);
+            for x in 0..sc.ks {
+                let s = &skeleton[geo.skel_knn[j * sc.ks + x] as usize];
+                row[base + 1 + x] = angle(&sub(s, yj), &b) * sc.factor_sa;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `proj(PE(x))` on a uniform grid `x_t = x0 + t·h`, `t < n`, read by linear interpolation.
+#[derive(Debug, Clone, Copy)]
+pub struct Table<'w> {
+    x0: f32,
+    inv_h: f32,
+    n: usize,
+    d: usize,
+    data: &'w [f32],
+}
+
+impl<'w> Table<'w> {
+    /// Grid cell and fraction of `x` (clamped to the grid).
+    #[inline]
+    fn at(&self, x: f32) -> (&'w [f32], &'w [f32], f32) {
+        let last = (self.n - 1) as f32;
+        let t = ((x - self.x0) * self.inv_h).clamp(0.0, last);
+        let k = (t as usize).min(self.n - 2);
+        let f = t - k as f32;
+        let d = self.d;
+        (
+            &self.data[k * d..(k + 1) * d],
+            &self.data[(k + 1) * d..(k + 2) * d],
+            f,
+        )
+    }
+
+    #[inline]
+    fn set(&self, x: f32, out: &mut [f32]) {
+        let (a, b, f) = self.at(x);
+        for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
+            *o = a + f * (b - a);
+        }
+    }
+
+    #[inline]
+    fn add(&self, x: f32, out: &mut [f32]) {
+        let (a, b, f) = self.at(x);
+        for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
+            *o += a + f * (b - a);
+        }
+    }
+
+    #[inline]
+    fn max(&self, x: f32, out: &mut [f32]) {
+        let (a, b, f) = self.at(x);
+        for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
+            let v = a + f * (b - a);
+            if v > *o {
+                *o = v;
+            }
+        }
+    }
+}
+
+/// Builds `proj(PE(x))` over `[x0, x1]` with `n` entries into `data` (`n × d`).
+#[allow(clippy::too_many_arguments)]
+fn build_table<'w>(
+    x0: f32,
+    x1: f32,
+    n: usize,
+    div_term: &[f32],
+    proj: &Linear<'_>,
+    chunk: &mut [f32],
+    widen: &mut [f32],
+    data: &'w mut [f32],
+) -> Result<Table<'w>> {
+    let d = 2 * div_term.len();
+    let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
+    let h = (x1 - x0) / (n - 1) as f32;
+    let data = data.get_mut(..n * d).ok_or(Error::Internal)?;
+    let mut t0 = 0;
+    while t0 < n {
+        let t1 = (t0 + TABLE_CHUNK).min(n);
+        let rows = t1 - t0;
+        let pe = chunk.get_mut(..rows * d).ok_or(Error::Internal)?;
+        for (r, row) in pe.chunks_exact_mut(d).enumerate() {
+            positional_encoding(x0 + (t0 + r) as f32 * h, div_term, row);
+        }
+        linear(
+            pe,
+            rows,
+            d,
+            &proj.weight,
+            &proj.bias,
+            d,
+            &mut data[t0 * d..t1 * d],
+            widen,
+        )?;
+        t0 = t1;
+    }
+    Ok(Table {
+        x0,
+        inv_h: 1.0 / h,
+        n,
+        d,
+        data,
+    })
+}
+
+/// The four tables of the tabulated mode (the skeleton pair only for skeleton models).
+#[derive(Debug, Clone, Copy)]
+struct Tables<'w> {
+    dist: Table<'w>,
+    angle: Table<'w>,
+    skel: Option<(Table<'w>, Table<'w>)>,
+}
+
+/// Scratch of the exact mode: `PE` rows, one projected row, the reduction accumulator
+/// (`L × d` each).
+#[derive(Debug)]
+pub struct ExactBuffers<'w> {
+    /// `PE` of one scalar per key.
+    pub pe: &'w mut [f32],
+    /// Projection of `pe`.
+    pub proj: &'w mut [f32],
+    /// Angular reduction accumulator.
+    pub acc: &'w mut [f32],
+}
+
+/// Produces embedding rows in either mode.
+#[derive(Debug)]
+pub struct Embedder<'a, 'w> {
+    mode: EmbeddingMode,
+    sc: Scales,
+    d: usize,
+    div_term: &'w [f32],
+    weights: &'a TransformerWeights<'a>,
+    tables: Option<Tables<'w>>,
+    scalars: &'w mut [f32],
+    exact: ExactBuffers<'w>,
+    widen: &'w mut [f32],
+}
+
+/// Buffers of an [`Embedder`].
+#[derive(Debug)]
+pub struct EmbedderBuffers<'w> {
+    /// `d / 2` floats: `div_term` widened.
+    pub div_term: &'w mut [f32],
+    /// Table storage, [`table_elems`] floats.
+    pub tables: &'w mut [f32],
+    /// Row scalars, `L × stride`.
+    pub scalars: &'w mut [f32],
+    /// Exact-mode scratch (also the chunk buffer of table building).
+    pub exact: ExactBuffers<'w>,
+    /// f16 widening block.
+    pub widen: &'w mut [f32],
+}
+
+/// Floats of the table storage for `config` (zero rows are never allocated without a
+/// skeleton).
+pub const fn table_elems(config: &ModelConfig) -> usize {
+    let d = config.transformer.hidden_dim as usize;
+    let per = DISTANCE_TABLE_ENTRIES + ANGLE_TABLE_ENTRIES;
+    if config.skeleton.num_skeleton > 0 {
+        2 * per * d
+    } else {
+        per * d
+    }
+}
+
+/// Scalars per key of a row (see [`row_scalars`]).
+pub const fn scalar_stride(config: &ModelConfig) -> usize {
+    let k = config.transformer.angle_k as usize;
+    if config.skeleton.num_skeleton > 0 {
+        2 + k + config.skeleton.k_s as usize
+    } else {
+        1 + k
+    }
+}
+
+impl<'a, 'w> Embedder<'a, 'w> {
+    /// Prepares the embedder for the clouds `geos`; in the tabulated mode this builds the
+    /// tables over the ranges both clouds need.
+    pub fn new(
+        config: &ModelConfig,
+        mode: EmbeddingMode,
+        weights: &'a TransformerWeights<'a>,
+        geos: [&TokenGeometry<'_>; 2],
+        b: EmbedderBuffers<'w>,
+    ) -> Result<Self> {
+        let sc = Scales::new(config);
+        let d = config.transformer.hidden_dim as usize;
+        let div = b.div_term.get_mut(..d / 2).ok_or(Error::Internal)?;
+        weights
+            .embedding
+            .div_term
+            .widen_into(div)
+            .ok_or(Error::Internal)?;
+        let div: &'w [f32] = div;
+        let EmbedderBuffers {
+            tables: tstore,
+            scalars,
+            exact,
+            widen,
+            ..
+        } = b;
+        let tables = match mode {
+            EmbeddingMode::Exact => None,
+            EmbeddingMode::Tabulated => {
+                let (dist_store, rest) = tstore
+                    .split_at_mut_checked(DISTANCE_TABLE_ENTRIES * d)
+                    .ok_or(Error::Internal)?;
+                let (angle_store, rest) = rest
+                    .split_at_mut_checked(ANGLE_TABLE_ENTRIES * d)
+                    .ok_or(Error::Internal)?;
+                let diam = geos[0].diameter().max(geos[1].diameter());
+                let rho_max = diam / sc.sigma_d * (1.0 + 1e-4) + 1e-6;
+                let pi = core::f32::consts::PI;
+                let e = &weights.embedding;
+                let dist = build_table(
+                    0.0,
+                    rho_max,
+                    DISTANCE_TABLE_ENTRIES,
+                    div,
+                    &e.proj_d,
+                    exact.pe,
+                    widen,
+                    dist_store,
+                )?;
+                let angle = build_table(
+                    0.0,
+                    pi * sc.factor_a * (1.0 + 1e-6),
+                    ANGLE_TABLE_ENTRIES,
+                    div,
+                    &e.proj_a,
+                    exact.pe,
+                    widen,
+                    angle_store,
+                )?;
+                let skel = match &weights.skeleton_embedding {
+                    Some(s) => {
+                        let (sd, rest) = rest
+                            .split_at_mut_checked(DISTANCE_TABLE_ENTRIES * d)
+                            .ok_or(Error::Internal)?;
+                        let sa = rest
+                            .get_mut(..ANGLE_TABLE_ENTRIES * d)
+                            .ok_or(Error::Internal)?;
+                        let span = geos[0].rho_span().max(geos[1].rho_span());
+                        let x = span / sc.sigma_sd * (1.0 + 1e-4) + 1e-6;
+                        Some((
+                            build_table(
+                                -x,
+                                x,
+                                DISTANCE_TABLE_ENTRIES,
+                                div,
+                                &s.proj_d,
+                                exact.pe,
+                                widen,
+                                sd,
+                            )?,
+                            build_table(
+                                0.0,
+                                pi * sc.factor_sa * (1.0 + 1e-6),
+                                ANGLE_TABLE_ENTRIES,
+                                div,
+                                &s.proj_a,
+                                exact.pe,
+                                widen,
+                                sa,
+                            )?,
+                        ))
+                    }
+                    None => None,
+                };
+                Some(Tables { dist, angle, skel })
+            }
+        };
+        Ok(Embedder {
+            mode,
+            sc,
+            d,
+            div_term: div,
+            weights,
+            tables,
+            scalars,
+            exact,
+            widen,
+        })
+    }
+
+    /// The embedding rows of query `i`: `g` ← `r^p_i·` (`L × d`) and, for skeleton models,
+    /// `s` ← `r^s_i·` (`L × d`).
+    pub fn rows(
+        &mut self,
+        geo: &TokenGeometry<'_>,
+        i: usize,
+        g: &mut [f32],
+        s: Option<&mut [f32]>,
+    ) -> Result<()> {
+        let l = geo.len();
+        let d = self.d;
+        let st = self.sc.stride();
+        row_scalars(geo, &self.sc, i, self.scalars)?;
+        let sc = self.sc;
+        let g = g.get_mut(..l * d).ok_or(Error::Internal)?;
+        let scalars = &self.scalars[..l * st];
+        match (self.mode, &self.tables) {
+            (EmbeddingMode::Tabulated, Some(t)) => {
+                let inv_k = 1.0 / sc.k as f32;
+                for (row, x) in g.chunks_exact_mut(d).zip(scalars.chunks_exact(st)) {
+                    t.angle.set(x[1], row);
+                    for m in 1..sc.k {
+                        if sc.mean_a {
+                            t.angle.add(x[1 + m], row);
+                        } else {
+                            t.angle.max(x[1 + m], row);
+                        }
+                    }
+                    if sc.mean_a {
+                        for v in row.iter_mut() {
+                            *v *= inv_k;
+                        }
+                    }
+                    t.dist.add(x[0], row);
+                }
+                if let (Some(s), Some((td, ta))) = (s, &t.skel) {
+                    let s = s.get_mut(..l * d).ok_or(Error::Internal)?;
+                    let inv_ks = 1.0 / sc.ks as f32;
+                    let base = 1 + sc.k;
+                    for (row, x) in s.chunks_exact_mut(d).zip(scalars.chunks_exact(st)) {
+                        ta.set(x[base + 1], row);
+                        for xx in 1..sc.ks {
+                            ta.add(x[base + 1 + xx], row);
+                        }
+                        for v in row.iter_mut() {
+                            *v *= inv_ks;
+                        }
+                        td.add(x[base], row);
+                    }
+                }
+                Ok(())
+            }
+            (EmbeddingMode::Exact, _) => self.exact_rows(l, g, s),
+            _ => Err(Error::Internal),
+        }
+    }
+
+    /// Exact rows: `PE` of every key's scalars, projected with the layer weights.
+    fn exact_rows(&mut self, l: usize, g: &mut [f32], s: Option<&mut [f32]>) -> Result<()> {
+        let d = self.d;
+        let sc = self.sc;
+        let st = sc.stride();
+        let e = &self.weights.embedding;
+        let ExactBuffers { pe, proj, acc } = &mut self.exact;
+        let pe = pe.get_mut(..l * d).ok_or(Error::Internal)?;
+        let proj = proj.get_mut(..l * d).ok_or(Error::Internal)?;
+        let acc = acc.get_mut(..l * d).ok_or(Error::Internal)?;
+        let scalars = &self.scalars[..l * st];
+        let encode = |pe: &mut [f32], col: usize| {
+            for (row, x) in pe.chunks_exact_mut(d).zip(scalars.chunks_exact(st)) {
+                positional_encoding(x[col], self.div_term, row);
+            }
+        };
+        // r^p = proj_d(PE(ρ)) + reduce_m proj_a(PE(θ_m)).
+        encode(pe, 0);
+        linear(pe, l, d, &e.proj_d.weight, &e.proj_d.bias, d, g, self.widen)?;
+        for m in 0..sc.k {
+            encode(pe, 1 + m);
+            let out: &mut [f32] = if m == 0 { acc } else { proj };
+            linear(
+                pe,
+                l,
+                d,
+                &e.proj_a.weight,
+                &e.proj_a.bias,
+                d,
+                out,
+                self.widen,
+            )?;
+            if m > 0 {
+                for (a, &p) in acc.iter_mut().zip(proj.iter()) {
+                    if sc.mean_a {
+                        *a += p;
+                    } else if p > *a {
+                        *a = p;
+                    }
+                }
+            }
+        }
+        let inv_k = if sc.mean_a { 1.0 / sc.k as f32 } else { 1.0 };
+        for (gv, &a) in g.iter_mut().zip(acc.iter()) {
+            *gv += if sc.mean_a { a * inv_k } else { a };
+        }
+        // r^s = proj_d(PE(Δρ)) + mean_x proj_a(PE(θ^s_x)).
+        if let (Some(s), Some(se)) = (s, &self.weights.skeleton_embedding) {
+            let s = s.get_mut(..l * d).ok_or(Error::Internal)?;
+            let base = 1 + sc.k;
+            encode(pe, base);
+            linear(
+                pe,
+                l,
+                d,
+                &se.proj_d.weight,
+                &se.proj_d.bias,
+                d,
+                s,
+                self.widen,
+            )?;
+            for x in 0..sc.ks {
+                encode(pe, base + 1 + x);
+                let out: &mut [f32] = if x == 0 { acc } else { proj };
+                linear(
+                    pe,
+                    l,
+                    d,
+                    &se.proj_a.weight,
+                    &se.proj_a.bias,
+                    d,
+                    out,
+                    self.widen,
+                )?;
+                if x > 0 {
+                    for (a, &p) in acc.iter_mut().zip(proj.iter()) {
+                        *a += p;
+                    }
+                }
+            }
+            let inv = 1.0 / sc.ks as f32;
+            for (sv, &a) in s.iter_mut().zip(acc.iter()) {
+                *sv += a * inv;
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,90 @@
+//! Workspace regions of the transformer (exact sizes for a configuration and capacity).
+//!
+//! Memory is O(L·d) per cloud plus O(L) per query row (spec §3.6): no region grows with L².
+
+use crate::backbone::plan::WIDEN_COLS;
+use crate::config::ModelConfig;
+use crate::transformer::attention::CROSS_BLOCK;
+use crate::transformer::embedding::{TABLE_CHUNK, scalar_stride, table_elems};
+use crate::workspace::{Capacity, Region};
+
+const F32: usize = 4;
+
+const fn on(b: bool, n: usize) -> usize {
+    if b { n } else { 0 }
+}
+
+const fn max(a: usize, b: usize) -> usize {
+    if a > b { a } else { b }
+}
+
+/// Tokens per cloud at capacity: superpoints plus the model's skeleton points.
+pub const fn tokens(c: &ModelConfig, cap: &Capacity) -> usize {
+    cap.superpoints(c) as usize + c.skeleton.num_skeleton as usize
+}
+
+/// The `i`-th transformer region, or `None` past the last. Order is the order
+/// [`crate::transformer::forward`] takes them in.
+pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
+    let l = tokens(c, cap);
+    let t = &c.transformer;
+    let d = t.hidden_dim as usize;
+    let h = t.num_heads as usize;
+    let k = t.angle_k as usize;
+    let skel = c.skeleton.num_skeleton > 0;
+    let ks = if skel { c.skeleton.k_s as usize } else { 0 };
+    let list: [(&'static str, usize); 28] = [
+        ("transformer.tokens", 2 * l * 3 * F32),
+        ("transformer.x", 2 * l * d * F32),
+        ("transformer.pos_enc", on(skel, 2 * l * d * F32)),
+        ("transformer.q", l * d * F32),
+        ("transformer.k", l * d * F32),
+        ("transformer.v", l * d * F32),
+        ("transformer.attn", l * d * F32),
+        ("transformer.z", l * d * F32),
+        ("transformer.hidden", l * 2 * d * F32),
+        ("transformer.row_embedding", l * d * F32),
+        ("transformer.row_skeleton", on(skel, l * d * F32)),
+        ("transformer.scores", max(l * h, CROSS_BLOCK * l) * F32),
+        ("transformer.fold", 3 * h * d * F32),
+        ("transformer.layer_weights", 2 * d * d * F32),
+        ("transformer.geometry.sq", 2 * l * F32),
+        ("transformer.geometry.angle_knn", 2 * l * k * 4),
+        ("transformer.geometry.skel_knn", 2 * l * ks * 4),
+        ("transformer.geometry.rho", 2 * l * F32),
+        ("transformer.select.indices", max(k + 1, ks) * 4),
+        ("transformer.select.keys", max(k + 1, ks) * F32),
+        ("transformer.div_term", d / 2 * F32),
+        ("transformer.tables", table_elems(c) * F32),
+        ("transformer.row_scalars", l * scalar_stride(c) * F32),
+        ("transformer.exact.pe", max(l, TABLE_CHUNK) * d * F32),
+        ("transformer.exact.proj", l * d * F32),
+        ("transformer.exact.acc", l * d * F32),
+        (
+            "transformer.widen",
+            WIDEN_COLS * max(c.coarse_channels(), 2 * d) * F32,
+        ),
+        ("transformer.feats", 2 * l * t.output_dim as usize * F32),
+    ];
+    if i < list.len() {
+        Some(Region {
+            name: list[i].0,
+            level: None,
+            bytes: list[i].1,
+        })
+    } else {
+        None
+    }
+}
+
+/// Bytes of all transformer regions, each padded to [`crate::workspace::REGION_ALIGN`].
+pub const fn bytes(c: &ModelConfig, cap: &Capacity) -> usize {
+    let a = crate::workspace::REGION_ALIGN;
+    let mut total = 0;
+    let mut i = 0;
+    while let Some(reg) = region(c, cap, i) {
+        total += reg.bytes.div_ceil(a) * a;
+        i += 1;
+    }
+    total
+}
