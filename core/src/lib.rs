@@ -15,6 +15,9 @@
 #![deny(unsafe_code)]
 #![warn(missing_docs)]
 
+#[cfg(feature = "std")]
+extern crate std;
+
 #[cfg(target_endian = "big")]
 compile_error!(
     "speal-core views little-endian blob tensors in place and needs a little-endian target"

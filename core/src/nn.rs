@@ -94,23 +94,87 @@ pub fn softmax_strided(x: &mut [f32], offset: usize, stride: usize, count: usize
     }
 }
 
+/// `eˣ` for `x ≤ 88` without a libm call, branch-free and vectorisable: Cody–Waite reduction
+/// by ln 2 and a degree-6 polynomial on `[−ln2/2, ln2/2]`; within 2.1 f32 epsilons (relative)
+/// of the exact value over `[−87, 88]`, and `e⁻⁸⁷` below.
+#[inline(always)]
+pub fn exp_fast(x: f32) -> f32 {
+    const LOG2E: f32 = core::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let x = x.clamp(-87.0, 88.0);
+    // Round to nearest without `floor` (not in `core`): truncation of x·log₂e ± 0.5.
+    let t = x * LOG2E;
+    let n = (if t < 0.0 { t - 0.5 } else { t + 0.5 }) as i32 as f32;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    // Taylor terms up to r⁶/720 (|r| ≤ 0.347: truncation < 1e-8 relative).
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let bits = ((n as i32 + 127) as u32) << 23;
+    p * f32::from_bits(bits)
+}
+
+/// Softmax of a contiguous row in place with [`exp_fast`] (max subtracted; sixteen partial
+/// sums): the vectorisable variant of [`softmax`].
+#[inline(always)]
+pub fn softmax_fast(x: &mut [f32]) {
+    const W: usize = 16;
+    if x.is_empty() {
+        return;
+    }
+    let mut m = [f32::NEG_INFINITY; W];
+    let mut chunks = x.chunks_exact(W);
+    for c in &mut chunks {
+        for l in 0..W {
+            m[l] = if c[l] > m[l] { c[l] } else { m[l] };
+        }
+    }
+    let mut max = f32::NEG_INFINITY;
+    for &v in m.iter().chain(chunks.remainder()) {
+        max = if v > max { v } else { max };
+    }
+    let mut acc = [0.0f32; W];
+    let mut chunks = x.chunks_exact_mut(W);
+    for c in &mut chunks {
+        for l in 0..W {
+            c[l] = exp_fast(c[l] - max);
+            acc[l] += c[l];
+        }
+    }
+    let mut sum = 0.0f64;
+    for v in chunks.into_remainder() {
+        *v = exp_fast(*v - max);
+        sum += *v as f64;
+    }
+    for a in acc {
+        sum += a as f64;
+    }
+    let inv = (1.0 / sum) as f32;
+    for v in x.iter_mut() {
+        *v *= inv;
+    }
+}
+
 /// Softmax of a contiguous row in place.
 pub fn softmax(x: &mut [f32]) {
     let n = x.len();
     softmax_strided(x, 0, 1, n);
 }
 
-/// `a · b` with eight partial sums (vectorisable; the order is fixed, so results are
-/// deterministic).
-#[inline]
+/// `a · b` with sixteen partial sums (one AVX-512 register, or four SSE ones; the order is
+/// fixed, so results are deterministic and equal across vector widths).
+#[inline(always)]
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    const W: usize = 16;
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0.0f32; 8];
-    let mut ca = a.chunks_exact(8);
-    let mut cb = b.chunks_exact(8);
+    let mut acc = [0.0f32; W];
+    let mut ca = a.chunks_exact(W);
+    let mut cb = b.chunks_exact(W);
     for (x, y) in (&mut ca).zip(&mut cb) {
-        for l in 0..8 {
+        for l in 0..W {
             acc[l] += x[l] * y[l];
         }
     }
@@ -118,11 +182,18 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
         tail += x * y;
     }
-    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+    let mut w = W;
+    while w > 1 {
+        w /= 2;
+        for l in 0..w {
+            acc[l] += acc[l + w];
+        }
+    }
+    acc[0] + tail
 }
 
 /// `y += alpha · x`.
-#[inline]
+#[inline(always)]
 pub fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
     for (y, &x) in y.iter_mut().zip(x) {
         *y += alpha * x;
@@ -142,6 +213,33 @@ mod tests {
         assert!((a.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         for (x, y) in a.iter().zip(&b) {
             assert!((x - y).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn exp_fast_is_within_2_ulp() {
+        let mut worst = 0.0f64;
+        for i in 0..=200_000 {
+            let x = -87.0 + i as f32 * (95.0 / 200_000.0);
+            if x > 88.0 {
+                break;
+            }
+            let want = libm::exp(x as f64);
+            let got = exp_fast(x) as f64;
+            let ulp = (libm::exp(x as f64) as f32).abs() as f64 * f32::EPSILON as f64;
+            worst = worst.max((got - want).abs() / ulp);
+        }
+        assert!(worst <= 2.1, "{worst} ulp");
+        assert_eq!(exp_fast(-1000.0), exp_fast(-87.0));
+        let mut a = [
+            1.0f32, 2.0, 3.0, -50.0, 0.5, 7.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 1.0,
+            2.0,
+        ];
+        let mut b = a;
+        softmax(&mut a);
+        softmax_fast(&mut b);
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() <= 1e-6 * x.max(1e-30), "{x} vs {y}");
         }
     }
 

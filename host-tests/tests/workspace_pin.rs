@@ -11,18 +11,20 @@ const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(),
 #[test]
 fn preset_workspace_bytes_are_pinned() {
     let pinned: &[(Preset, usize)] = &[
-        // Pyramid 32 081 024 + backbone 211 051 008 (checked by hand for this entry).
-        (Preset::GeoTransformerKitti, 243_132_032),
-        (Preset::GeoTransformer3DMatch, 209_826_176),
-        (Preset::SpealKitti, 243_132_032),
-        (Preset::GeoTransformerKittiSmall, 85_083_776),
-        (Preset::GeoTransformer3DMatchSmall, 69_362_048),
-        (Preset::SpealKittiSmall, 85_083_776),
+        // Pyramid 32 081 024 + backbone 211 051 008 (checked by hand for this entry)
+        // + transformer 16 107 776.
+        (Preset::GeoTransformerKitti, 259_239_808),
+        (Preset::GeoTransformer3DMatch, 258_157_120),
+        // + SEM 4 139 968; transformer 21 954 112 with 64 skeleton tokens.
+        (Preset::SpealKitti, 269_226_112),
+        (Preset::GeoTransformerKittiSmall, 90_151_360),
+        (Preset::GeoTransformer3DMatchSmall, 78_504_064),
+        (Preset::SpealKittiSmall, 92_369_728),
     ];
     for &(p, bytes) in pinned {
         assert_eq!(workspace_bytes(&p.config(), &CAP), bytes, "{}", p.name());
     }
-    assert_eq!(KITTI_BYTES, 243_132_032);
+    assert_eq!(KITTI_BYTES, 259_239_808);
     // A LiDAR-style capacity with per-level caps.
     let lidar = Capacity::for_points(20_000)
         .with_level(1, 8_000)
@@ -31,8 +33,34 @@ fn preset_workspace_bytes_are_pinned() {
         .with_level(4, 500);
     assert_eq!(
         workspace_bytes(&ModelConfig::geotransformer_kitti(), &lidar),
-        188_690_368
+        197_418_112
     );
+}
+
+/// Streaming attention (spec §3.6): the transformer's workspace is affine in the token count
+/// (no L² term), checked as equal second differences over superpoint capacities.
+#[test]
+fn transformer_workspace_is_linear_in_tokens() {
+    use speal_core::transformer::plan;
+    for p in Preset::ALL {
+        let c = p.config();
+        // Multiples of 16 superpoints keep every region a multiple of the 64-byte alignment.
+        let at = |n: u32| plan::bytes(&c, &Capacity::for_points(n)) as i64;
+        let (a, b, d) = (at(512), at(1024), at(1536));
+        assert_eq!(
+            b - a,
+            d - b,
+            "{}: transformer bytes grow linearly",
+            p.name()
+        );
+        let skel = speal_core::skeleton::plan::bytes;
+        let (a, b, d) = (
+            skel(&c, &Capacity::for_points(512)) as i64,
+            skel(&c, &Capacity::for_points(1024)) as i64,
+            skel(&c, &Capacity::for_points(1536)) as i64,
+        );
+        assert_eq!(b - a, d - b, "{}: SEM bytes grow linearly", p.name());
+    }
 }
 
 /// The pyramid's regions by hand, KITTI at 20 000 points per cloud (40 000 stacked rows),

@@ -25,7 +25,7 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
         ("skeleton.feats", 2 * ns * ch * F32),
         ("skeleton.hidden1", n * h1 * F32),
         ("skeleton.hidden2", n * h2 * F32),
-        ("skeleton.weights", n * ns * F32),
+        ("skeleton.weights", 2 * n * ns * F32),
         ("skeleton.distances", n * F32),
         (
             "skeleton.widen",

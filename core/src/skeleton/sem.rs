@@ -22,6 +22,8 @@ pub struct Skeleton<'w> {
     pub radii: &'w [f32],
     /// Skeletal features `F̂_s` (N_s × C_c, row-major).
     pub feats: &'w [f32],
+    /// Convex weights `W` (n × N_s, row-major): each column sums to 1.
+    pub weights: &'w [f32],
 }
 
 /// Runs the SEM on both clouds. Takes the regions of [`plan::region`] from `carver` (nothing
@@ -60,13 +62,14 @@ pub fn extract<'w>(
     let (p_ref, p_src) = points.split_at_mut(ns * 3);
     let (r_ref, r_src) = radii.split_at_mut(ns);
     let (f_ref, f_src) = feats.split_at_mut(ns * c);
-    let outs = [(p_ref, r_ref, f_ref), (p_src, r_src, f_src)];
+    let (w_ref, w_src) = wbuf.split_at_mut(wbuf.len() / 2);
+    let outs = [(p_ref, r_ref, f_ref, w_ref), (p_src, r_src, f_src, w_src)];
     let mut result: heapless::Vec<Skeleton<'w>, 2> = heapless::Vec::new();
-    for (cloud, (pts, rad, fs)) in clouds.iter().zip(outs) {
+    for (cloud, (pts, rad, fs, wb)) in clouds.iter().zip(outs) {
         let n = cloud.points.len();
         let h1b = &mut hidden1[..n * h1];
         let h2b = &mut hidden2[..n * h2];
-        let wb = &mut wbuf[..n * ns];
+        let wb = &mut wb[..n * ns];
         // Weight MLP: Linear → LayerNorm → ReLU → Linear → LayerNorm → ReLU → Linear.
         linear(
             cloud.feats,
@@ -116,10 +119,12 @@ pub fn extract<'w>(
         gemm(1.0, wt, dm, 0.0, &mut rm)
             .then_some(())
             .ok_or(Error::Internal)?;
+        let wb: &'w [f32] = wb;
         let _ = result.push(Skeleton {
             points: skel,
             radii: rad,
             feats: fs,
+            weights: wb,
         });
     }
     let b = result.pop().ok_or(Error::Internal)?;

@@ -10,9 +10,9 @@ use crate::error::{Error, Result};
 use crate::linalg::dense::linear;
 use crate::linalg::{MatMut, MatRef, gemm};
 use crate::model::layers::Linear;
-use crate::nn::{axpy, dot, layer_norm, relu, softmax_strided};
+use crate::nn::{axpy, layer_norm, relu, softmax_fast};
 use crate::tensor::TensorView;
-use crate::transformer::embedding::{Embedder, TokenGeometry};
+use crate::transformer::embedding::{Embedder, RowScores, TokenGeometry};
 use crate::transformer::params::AttentionLayer;
 
 /// Query rows of one cross-attention block.
@@ -79,6 +79,7 @@ fn weight_f32<'s>(w: &TensorView<'s>, buf: &'s mut [f32]) -> Result<&'s [f32]> {
 
 /// `x ← LN_2(z + squeeze(ReLU(expand(z))))` with `z = LN_1(linear(o) + x)` (facts §4.3):
 /// the output projection, residuals and feed-forward block shared by both layer kinds.
+#[allow(clippy::too_many_arguments)]
 fn output_block(
     layer: &AttentionLayer<'_>,
     dims: Dims,
@@ -136,6 +137,7 @@ fn output_block(
 
 /// `W_hᵀ q_h` for every head: `out[h·d..(h+1)·d] = Σ_c q[h·dh + c] · W[h·dh + c, :]`
 /// (`W` is `[d_out = d, d_in = d]`, PyTorch layout).
+#[inline(always)]
 fn fold_query(q: &[f32], w: &[f32], dims: Dims, out: &mut [f32]) {
     let (d, dh) = (dims.d, dims.dh());
     out[..dims.heads * d].fill(0.0);
@@ -156,7 +158,7 @@ pub fn self_layer(
     layer: &AttentionLayer<'_>,
     dims: Dims,
     x: &mut [f32],
-    mut e_prime: Option<&mut [f32]>,
+    e_prime: Option<&mut [f32]>,
     geo: &TokenGeometry<'_>,
     emb: &mut Embedder<'_, '_>,
     b: &mut AttentionBuffers<'_>,
@@ -182,77 +184,223 @@ pub fn self_layer(
     let scale = 1.0 / libm::sqrtf(dh as f32);
     let g = b.row_embedding.get_mut(..l * d).ok_or(Error::Internal)?;
     let s = b.row_skeleton.get_mut(..l * d);
-    let mut s = if ws.is_some() {
+    let s = if ws.is_some() {
         Some(s.ok_or(Error::Internal)?)
     } else {
         None
     };
-    let scores = b.scores.get_mut(..l * heads).ok_or(Error::Internal)?;
-    let (up, rest) = b.fold.split_at_mut(heads * d);
+    let rows = SelfRows {
+        dims,
+        l,
+        scale,
+        q: &b.q[..l * d],
+        k: &b.k[..l * d],
+        v: &b.v[..l * d],
+        wp,
+        ws,
+    };
+    let scores = b
+        .scores
+        .get_mut(..(2 + CROSS_BLOCK) * l * heads)
+        .ok_or(Error::Internal)?;
+    let attn = b.attn.get_mut(..l * d).ok_or(Error::Internal)?;
+    let e_prime = match e_prime {
+        Some(e) => Some(e.get_mut(..l * d).ok_or(Error::Internal)?),
+        None => None,
+    };
+    self_rows(&rows, geo, emb, g, s, scores, b.fold, attn, e_prime)?;
+    output_block(layer, dims, l, &b.attn[..l * d], x, b.z, b.hidden, b.widen)
+}
+
+/// Per-layer inputs of the self-attention row loop.
+struct SelfRows<'a> {
+    dims: Dims,
+    l: usize,
+    scale: f32,
+    q: &'a [f32],
+    k: &'a [f32],
+    v: &'a [f32],
+    wp: &'a [f32],
+    ws: Option<&'a [f32]>,
+}
+
+/// The query-row loop of [`self_layer`], compiled for the host's widest vector unit (the
+/// arithmetic is the same in every variant).
+#[allow(clippy::too_many_arguments)]
+fn self_rows(
+    r: &SelfRows<'_>,
+    geo: &TokenGeometry<'_>,
+    emb: &mut Embedder<'_, '_>,
+    g: &mut [f32],
+    s: Option<&mut [f32]>,
+    scores: &mut [f32],
+    fold: &mut [f32],
+    attn: &mut [f32],
+    e_prime: Option<&mut [f32]>,
+) -> Result<()> {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512F is present (checked just above).
+            #[allow(unsafe_code)]
+            return unsafe {
+                wide::self_rows_avx512(r, geo, emb, g, s, scores, fold, attn, e_prime)
+            };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present (checked just above).
+            #[allow(unsafe_code)]
+            return unsafe { wide::self_rows_avx2(r, geo, emb, g, s, scores, fold, attn, e_prime) };
+        }
+    }
+    self_rows_generic(r, geo, emb, g, s, scores, fold, attn, e_prime)
+}
+
+/// For every query row `i`: head-major scores `q_h·k_hj + (W_p,hᵀ q_h)·r^p_ij
+/// [+ (W_s,hᵀ q_h)·r^s_ij]`, scaled and softmaxed over `j`; then `o_i = Σ_j a_hij v_hj` and
+/// `E′_i = Σ_j a_hij r^s_ij` (per head's channels).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn self_rows_generic(
+    r: &SelfRows<'_>,
+    geo: &TokenGeometry<'_>,
+    emb: &mut Embedder<'_, '_>,
+    g: &mut [f32],
+    mut s: Option<&mut [f32]>,
+    scores: &mut [f32],
+    fold: &mut [f32],
+    attn: &mut [f32],
+    mut e_prime: Option<&mut [f32]>,
+) -> Result<()> {
+    let Dims { d, heads } = r.dims;
+    let dh = r.dims.dh();
+    let l = r.l;
+    let (up, rest) = fold.split_at_mut(heads * d);
     let us = &mut rest[..heads * d];
-    let k = &b.k[..l * d];
-    let v = &b.v[..l * d];
+    let (scores, rest) = scores.split_at_mut(l * heads);
+    let (heads_major, key_scores) = rest.split_at_mut(l * heads);
+    let key_scores = &mut key_scores[..CROSS_BLOCK * l * heads];
     for i in 0..l {
-        emb.rows(geo, i, g, s.as_deref_mut())?;
-        let qi = &b.q[i * d..(i + 1) * d];
-        // Scores: q_h·k_hj + (W_p,hᵀ q_h)·r^p_ij [+ (W_s,hᵀ q_h)·r^s_ij].
-        for (j, sc) in scores.chunks_exact_mut(heads).enumerate() {
-            let kj = &k[j * d..(j + 1) * d];
-            for (h, v) in sc.iter_mut().enumerate() {
-                *v = dot(&qi[h * dh..(h + 1) * dh], &kj[h * dh..(h + 1) * dh]);
-            }
-        }
-        fold_query(qi, wp, dims, up);
-        let gm = MatRef::row_major(g, l, d).ok_or(Error::Internal)?;
-        let um = MatRef::row_major(up, heads, d).ok_or(Error::Internal)?.t();
-        let mut sm = MatMut::row_major(scores, l, heads).ok_or(Error::Internal)?;
-        if !gemm(1.0, gm, um, 1.0, &mut sm) {
-            return Err(Error::Internal);
-        }
-        if let (Some(ws), Some(s)) = (ws, s.as_deref()) {
-            fold_query(qi, ws, dims, us);
-            let smat = MatRef::row_major(s, l, d).ok_or(Error::Internal)?;
-            let um = MatRef::row_major(us, heads, d).ok_or(Error::Internal)?.t();
-            let mut sm = MatMut::row_major(scores, l, heads).ok_or(Error::Internal)?;
-            if !gemm(1.0, smat, um, 1.0, &mut sm) {
-                return Err(Error::Internal);
-            }
-        }
-        for v in scores.iter_mut() {
-            *v *= scale;
-        }
-        for h in 0..heads {
-            softmax_strided(scores, h, heads, l);
-        }
-        // o_i = Σ_j a_hij v_hj; E′_i = Σ_j a_hij r^s_ij (per head's channels).
-        let oi = &mut b.attn[i * d..(i + 1) * d];
-        oi.fill(0.0);
-        for (j, a) in scores.chunks_exact(heads).enumerate() {
-            let vj = &v[j * d..(j + 1) * d];
+        let qi = &r.q[i * d..(i + 1) * d];
+        // q_h·k_hj for a block of query rows at a time (one matrix product per head).
+        let (b0, row) = (i - i % CROSS_BLOCK, i % CROSS_BLOCK);
+        if row == 0 {
+            let rows = CROSS_BLOCK.min(l - b0);
             for h in 0..heads {
-                axpy(
-                    a[h],
-                    &vj[h * dh..(h + 1) * dh],
-                    &mut oi[h * dh..(h + 1) * dh],
-                );
-            }
-        }
-        if let (Some(ep), Some(s)) = (e_prime.as_deref_mut(), s.as_deref()) {
-            let ei = &mut ep[i * d..(i + 1) * d];
-            ei.fill(0.0);
-            for (j, a) in scores.chunks_exact(heads).enumerate() {
-                let sj = &s[j * d..(j + 1) * d];
-                for h in 0..heads {
-                    axpy(
-                        a[h],
-                        &sj[h * dh..(h + 1) * dh],
-                        &mut ei[h * dh..(h + 1) * dh],
-                    );
+                let qh =
+                    MatRef::new(&r.q[b0 * d + h * dh..], rows, dh, d, 1).ok_or(Error::Internal)?;
+                let kh = MatRef::new(&r.k[h * dh..], l, dh, d, 1)
+                    .ok_or(Error::Internal)?
+                    .t();
+                let out = &mut key_scores[h * CROSS_BLOCK * l..][..rows * l];
+                let mut c = MatMut::row_major(out, rows, l).ok_or(Error::Internal)?;
+                if !gemm(1.0, qh, kh, 0.0, &mut c) {
+                    return Err(Error::Internal);
                 }
             }
         }
+        for (j, sc) in scores.chunks_exact_mut(heads).enumerate() {
+            for (h, v) in sc.iter_mut().enumerate() {
+                *v = key_scores[h * CROSS_BLOCK * l + row * l + j];
+            }
+        }
+        fold_query(qi, r.wp, r.dims, up);
+        if let Some(ws) = r.ws {
+            fold_query(qi, ws, r.dims, us);
+        }
+        let mut rs = RowScores {
+            up,
+            us: r.ws.map(|_| &*us),
+            heads,
+            scores: &mut *scores,
+        };
+        emb.scores(geo, i, g, s.as_deref_mut(), &mut rs)?;
+        // Key-major scores to head-major rows, scaled; softmax over the keys of each head.
+        for (j, sc) in scores.chunks_exact(heads).enumerate() {
+            for (h, &v) in sc.iter().enumerate() {
+                heads_major[h * l + j] = v * r.scale;
+            }
+        }
+        let scores = &mut *heads_major;
+        for h in 0..heads {
+            softmax_fast(&mut scores[h * l..(h + 1) * l]);
+        }
+        weighted_rows(scores, r.v, r.dims, l, &mut attn[i * d..(i + 1) * d]);
+        if let (Some(ep), Some(s)) = (e_prime.as_deref_mut(), s.as_deref()) {
+            weighted_rows(scores, s, r.dims, l, &mut ep[i * d..(i + 1) * d]);
+        }
     }
-    output_block(layer, dims, l, &b.attn[..l * d], x, b.z, b.hidden, b.widen)
+    Ok(())
+}
+
+/// `out[h-channels] = Σ_j a[h·L + j] · rows[j][h-channels]` with the sums held in registers
+/// (sixteen channels at a time) rather than in `out`.
+#[inline(always)]
+fn weighted_rows(a: &[f32], rows: &[f32], dims: Dims, l: usize, out: &mut [f32]) {
+    const W: usize = 16;
+    let Dims { d, heads } = dims;
+    let dh = dims.dh();
+    for h in 0..heads {
+        let a = &a[h * l..(h + 1) * l];
+        let mut c = h * dh;
+        let end = (h + 1) * dh;
+        while c + W <= end {
+            let mut acc = [0.0f32; W];
+            for (j, &w) in a.iter().enumerate() {
+                let v = &rows[j * d + c..j * d + c + W];
+                for t in 0..W {
+                    acc[t] += w * v[t];
+                }
+            }
+            out[c..c + W].copy_from_slice(&acc);
+            c += W;
+        }
+        if c < end {
+            let o = &mut out[c..end];
+            o.fill(0.0);
+            for (j, &w) in a.iter().enumerate() {
+                axpy(w, &rows[j * d + c..j * d + end], o);
+            }
+        }
+    }
+}
+
+/// Wide-vector builds of the self-attention row loop for std x86-64 hosts.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod wide {
+    use super::{Embedder, Result, SelfRows, TokenGeometry, self_rows_generic};
+
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn self_rows_avx512(
+        r: &SelfRows<'_>,
+        geo: &TokenGeometry<'_>,
+        emb: &mut Embedder<'_, '_>,
+        g: &mut [f32],
+        s: Option<&mut [f32]>,
+        scores: &mut [f32],
+        fold: &mut [f32],
+        attn: &mut [f32],
+        e_prime: Option<&mut [f32]>,
+    ) -> Result<()> {
+        self_rows_generic(r, geo, emb, g, s, scores, fold, attn, e_prime)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2")]
+    pub(super) fn self_rows_avx2(
+        r: &SelfRows<'_>,
+        geo: &TokenGeometry<'_>,
+        emb: &mut Embedder<'_, '_>,
+        g: &mut [f32],
+        s: Option<&mut [f32]>,
+        scores: &mut [f32],
+        fold: &mut [f32],
+        attn: &mut [f32],
+        e_prime: Option<&mut [f32]>,
+    ) -> Result<()> {
+        self_rows_generic(r, geo, emb, g, s, scores, fold, attn, e_prime)
+    }
 }
 
 /// One (skeleton-aware) cross-attention layer (spec §3.4; facts §4.4 without a skeleton):
@@ -339,8 +487,8 @@ pub fn cross_layer(
             if !gemm(scale, qh, kh, 0.0, &mut sm) {
                 return Err(Error::Internal);
             }
-            for r in 0..rows {
-                softmax_strided(sc, r * lm, 1, lm);
+            for row in sc.chunks_exact_mut(lm) {
+                softmax_fast(row);
             }
             let am = MatRef::row_major(sc, rows, lm).ok_or(Error::Internal)?;
             let vh = MatRef::new(&v[h * dh..], lm, dh, d, 1).ok_or(Error::Internal)?;

@@ -57,6 +57,48 @@ pub fn angle(r: &Point, a: &Point) -> f32 {
     libm::atan2f(sin, cos)
 }
 
+/// [`angle`] through a branch-free polynomial `atan2` (vectorisable): Abramowitz & Stegun
+/// 4.4.49 on `[0, 1]` (error ≤ 2e-8) with octant reduction; in f32 the result is within
+/// 3e-7 rad of the correctly rounded angle. Used by the tabulated embedding mode only.
+#[inline(always)]
+pub fn angle_fast(r: &Point, a: &Point) -> f32 {
+    let (sin, cos) = sin_cos_terms(r, a);
+    atan2_nonneg(sin, cos)
+}
+
+/// `atan2(y, x)` for `y ≥ 0` (see [`angle_fast`]); 0 for `(0, +0)`, π for `(0, x < 0)`.
+#[inline(always)]
+pub fn atan2_nonneg(y: f32, x: f32) -> f32 {
+    const C: [f32; 9] = [
+        1.0,
+        -0.333_331_45,
+        0.199_935_51,
+        -0.142_089,
+        0.106_562_64,
+        -0.075_289_64,
+        0.042_909_614,
+        -0.016_165_737,
+        0.002_866_225_7,
+    ];
+    let ax = x.abs();
+    let swap = y > ax;
+    let (num, den) = if swap { (ax, y) } else { (y, ax) };
+    let r = if den > 0.0 { num / den } else { 0.0 };
+    let z = r * r;
+    let mut p = C[8];
+    for &c in C[..8].iter().rev() {
+        p = p * z + c;
+    }
+    let mut t = r * p;
+    if swap {
+        t = core::f32::consts::FRAC_PI_2 - t;
+    }
+    if x < 0.0 {
+        t = core::f32::consts::PI - t;
+    }
+    t
+}
+
 /// `(‖r × a‖, r · a)`, the two arguments of [`angle`].
 #[inline]
 pub fn sin_cos_terms(r: &Point, a: &Point) -> (f32, f32) {
@@ -99,7 +141,7 @@ pub fn select_smallest(
         }
         let v = key(j);
         // Position of (v, j) among the kept entries; j is larger than every kept index.
-        if len == k && !(v < keys[k - 1]) {
+        if len == k && v >= keys[k - 1] {
             continue;
         }
         let mut pos = if len < k { len } else { k - 1 };
@@ -211,6 +253,21 @@ mod tests {
         assert_eq!(angle(&[-1.0, -2.0, -3.0], &[0.0; 3]), 0.0, "−0 dot is +0");
         let a = angle(&[1.0, 0.0, 0.0], &[0.0, 3.0, 0.0]);
         assert!((a - core::f32::consts::FRAC_PI_2).abs() < 1e-6);
+    }
+
+    #[test]
+    fn fast_atan2_is_within_3e7_of_libm() {
+        let mut worst = 0.0f32;
+        for i in 0..=2000 {
+            for &x in &[-3.0f32, -1.0, -0.25, 0.0, 0.5, 1.0, 7.0] {
+                let y = i as f32 * 0.003;
+                let e = (atan2_nonneg(y, x) - libm::atan2f(y, x)).abs();
+                worst = worst.max(e);
+            }
+        }
+        assert!(worst <= 3e-7, "{worst}");
+        assert_eq!(atan2_nonneg(0.0, 0.0), 0.0);
+        assert_eq!(atan2_nonneg(0.0, -2.0), core::f32::consts::PI);
     }
 
     #[test]

@@ -45,7 +45,10 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
         ("transformer.hidden", l * 2 * d * F32),
         ("transformer.row_embedding", l * d * F32),
         ("transformer.row_skeleton", on(skel, l * d * F32)),
-        ("transformer.scores", max(l * h, CROSS_BLOCK * l) * F32),
+        (
+            "transformer.scores",
+            max((2 + CROSS_BLOCK) * l * h, CROSS_BLOCK * l) * F32,
+        ),
         ("transformer.fold", 3 * h * d * F32),
         ("transformer.layer_weights", 2 * d * d * F32),
         ("transformer.geometry.sq", 2 * l * F32),

@@ -1,4 +1,4 @@
-//! Linear, GroupNorm and the backbone blocks (facts §3.1–3.2).
+//! Linear, GroupNorm, LayerNorm and the backbone blocks (facts §3.1–3.2, §4.3).
 
 use burn::module::{Module, Param};
 use burn::tensor::activation::leaky_relu;
@@ -6,7 +6,7 @@ use burn::tensor::{Int, Tensor};
 use speal_core::model::schema::Scope;
 
 use super::kpconv::KpConv;
-use super::{GROUP_NORM_EPS, LEAKY_SLOPE, Loader, Result};
+use super::{GROUP_NORM_EPS, LAYER_NORM_EPS, LEAKY_SLOPE, Loader, Result};
 
 /// `nn.Linear` with the PyTorch layout: `weight` `[out, in]`, `bias` `[out]`.
 #[derive(Module, Debug)]
@@ -21,6 +21,56 @@ impl Linear {
     /// `[N, in]` → `[N, out]`.
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         x.matmul(self.weight.val().transpose()) + self.bias.val().unsqueeze::<2>()
+    }
+}
+
+impl Linear {
+    /// Loads `{names.0}` `[out, inp]` and `{names.1}` `[out]` of `scope`.
+    pub(crate) fn load(
+        loader: &Loader<'_>,
+        scope: Scope,
+        names: (&'static str, &'static str),
+        inp: usize,
+        out: usize,
+    ) -> Result<Self> {
+        Ok(Linear {
+            weight: loader.param(scope, names.0, [out, inp])?,
+            bias: loader.param(scope, names.1, [out])?,
+        })
+    }
+}
+
+/// `nn.LayerNorm` over the last dimension (facts §4.3, spec §2): biased variance, eps 1e-5,
+/// per-channel affine map.
+#[derive(Module, Debug)]
+pub struct LayerNorm {
+    /// γ `[C]`.
+    pub weight: Param<Tensor<1>>,
+    /// β `[C]`.
+    pub bias: Param<Tensor<1>>,
+}
+
+impl LayerNorm {
+    /// Loads `{names.0}`, `{names.1}` (both `[c]`) of `scope`.
+    pub(crate) fn load(
+        loader: &Loader<'_>,
+        scope: Scope,
+        names: (&'static str, &'static str),
+        c: usize,
+    ) -> Result<Self> {
+        Ok(LayerNorm {
+            weight: loader.param(scope, names.0, [c])?,
+            bias: loader.param(scope, names.1, [c])?,
+        })
+    }
+
+    /// `[N, C]` → `[N, C]`.
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let mean = x.clone().mean_dim(1);
+        let centred = x - mean;
+        let var = centred.clone().square().mean_dim(1);
+        let normed = centred / var.add_scalar(LAYER_NORM_EPS).sqrt();
+        normed * self.weight.val().unsqueeze::<2>() + self.bias.val().unsqueeze::<2>()
     }
 }
 

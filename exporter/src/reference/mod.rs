@@ -1,4 +1,6 @@
-//! Reference model in burn: the KPConv-FPN backbone (facts §2–§3), trainable.
+//! Reference model in burn, trainable: the KPConv-FPN backbone (facts §2–§3), the Skeleton
+//! Extraction Module (spec §2) and the (Skeleton-Aware) Geometric Transformer (facts §4,
+//! spec §3), run together on a pair of clouds by [`CoarseHead`].
 //!
 //! Everything here is written against burn's device-dispatched tensors, so one model runs on any
 //! backend the `burn` dependency enables: [`plain_device`] for inference and validation,
@@ -6,8 +8,9 @@
 //! only released by a backward pass, so inference belongs on the plain device (use
 //! [`burn::module::Module::valid`] to move a trained model there).
 //!
-//! Trainable tensors are burn [`Param`]s; the KPConv `kernel_points` are plain constant tensors
-//! (facts §8 item 1: loaded from the checkpoint, never trained or regenerated).
+//! Trainable tensors are burn [`Param`]s; the KPConv `kernel_points` and the transformer's
+//! `div_term` are plain constant tensors (buffers: loaded from the checkpoint, never trained or
+//! regenerated, facts §8 item 1, §4.2).
 //!
 //! Weights load strictly from a [`StateDict`] under the official state-dict keys (facts §7, the
 //! same names as [`speal_core::model::schema::for_each_tensor`]).
@@ -17,15 +20,22 @@ pub use burn;
 
 mod backbone;
 mod blocks;
+mod embedding;
 mod kpconv;
 mod pyramid;
+mod sem;
+mod transformer;
 
 pub use backbone::{Backbone, BackboneOutput};
 pub use blocks::{
-    ConvBlock, GroupNorm, Linear, ResidualBlock, UnaryBlock, max_pool, nearest_upsample, sum_rows,
+    ConvBlock, GroupNorm, LayerNorm, Linear, ResidualBlock, UnaryBlock, max_pool, nearest_upsample,
+    sum_rows,
 };
+pub use embedding::{EmbeddingProjections, sinusoidal};
 pub use kpconv::KpConv;
 pub use pyramid::PyramidTensors;
+pub use sem::{Sem, SemOutput};
+pub use transformer::{AttentionLayer, CloudCoarse, CoarseHead, CoarseOutput, Transformer};
 
 use burn::module::Param;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -37,6 +47,8 @@ use crate::import::StateDict;
 pub const LEAKY_SLOPE: f64 = 0.1;
 /// GroupNorm epsilon (facts §3.1).
 pub const GROUP_NORM_EPS: f64 = 1e-5;
+/// LayerNorm epsilon (facts §4.3, spec §2).
+pub const LAYER_NORM_EPS: f64 = 1e-5;
 
 /// The CPU backend for inference and validation (burn's pure-Rust Flex backend).
 pub fn plain_device() -> Device {
@@ -70,6 +82,13 @@ pub enum ReferenceError {
     /// The pyramid does not fit the configuration or is inconsistent.
     #[error("pyramid: {0}")]
     Pyramid(String),
+    /// The model inputs are degenerate or do not fit the model (too few superpoints for the
+    /// angular neighbours or the skeleton, mismatched shapes).
+    #[error("input: {0}")]
+    Input(String),
+    /// A tensor could not be read back from the device.
+    #[error("reading a tensor: {0}")]
+    Read(String),
 }
 
 /// Result of this module.
