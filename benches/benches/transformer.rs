@@ -107,7 +107,7 @@ fn setup(config: ModelConfig, points: &[Vec<Point>; 2]) -> Setup {
     }
 }
 
-fn run(s: &Setup, model: &Model<'_>, arena: &mut [u64], mode: EmbeddingMode) {
+fn run(s: &Setup, model: &Model<'_>, arena: &mut [u64], mode: EmbeddingMode) -> Vec<f32> {
     let w = model.weights();
     let mut carver = Carver::new(bytemuck::cast_slice_mut(arena)).unwrap();
     let clouds = [0, 1].map(|i| CloudInput {
@@ -125,7 +125,10 @@ fn run(s: &Setup, model: &Model<'_>, arena: &mut [u64], mode: EmbeddingMode) {
         &mut carver,
         |_, _, _, _| {},
     )
-    .unwrap();
+    .unwrap()
+    .iter()
+    .flat_map(|c| c.feats.iter().copied())
+    .collect()
 }
 
 fn bench(c: &mut Criterion) {
@@ -141,7 +144,7 @@ fn bench(c: &mut Criterion) {
         let mut arena = vec![0u64; s.bytes / 8 + 1];
         let model = Model::open(s.blob.as_slice()).unwrap();
         g.bench_function(format!("core_{name}"), |b| {
-            b.iter(|| run(s, &model, &mut arena, EmbeddingMode::Tabulated))
+            b.iter(|| run(s, &model, &mut arena, EmbeddingMode::Tabulated).len())
         });
     }
     g.finish();
@@ -159,11 +162,18 @@ fn bench(c: &mut Criterion) {
         let model = Model::open(s.blob.as_slice()).unwrap();
         let time = |mode, arena: &mut [u64]| {
             let t = Instant::now();
-            run(s, &model, arena, mode);
-            t.elapsed().as_secs_f64()
+            let feats = run(s, &model, arena, mode);
+            (t.elapsed().as_secs_f64(), feats)
         };
-        let fast = time(EmbeddingMode::Tabulated, &mut arena);
-        let exact = time(EmbeddingMode::Exact, &mut arena);
+        let (fast, f_fast) = time(EmbeddingMode::Tabulated, &mut arena);
+        let (exact, f_exact) = time(EmbeddingMode::Exact, &mut arena);
+        // Error of the tabulated mode on this input: |tabulated − exact| over the normalised
+        // features, relative to max(1, |exact|).
+        let err = f_fast
+            .iter()
+            .zip(&f_exact)
+            .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
+            .fold(0.0f32, f32::max);
         // The burn reference (materialised L × L × d embeddings) on the same input, one run.
         let device = reference::plain_device();
         let head = reference::CoarseHead::load(&s.config, &s.state, &device).unwrap();
@@ -180,7 +190,8 @@ fn bench(c: &mut Criterion) {
         let _ = out.src.feats.into_data();
         let t_ref = t0.elapsed().as_secs_f64();
         println!(
-            "{name}: tabulated {fast:.3} s (budget {budget} s: {}), exact {exact:.3} s, \
+            "{name}: tabulated {fast:.3} s (budget {budget} s: {}), exact {exact:.3} s \
+             (tabulated − exact: {err:.1e} on the final features), \
              reference (burn) {t_ref:.3} s → core {:.1}× faster; workspace SEM {} B + transformer {} B",
             if fast <= budget { "within" } else { "OVER" },
             t_ref / fast,

@@ -171,7 +171,8 @@ const IDX: usize = core::mem::size_of::<Index>();
 /// (facts §1.4: `neighbors[s]`, `subsampling[s]`, `upsampling[s]` for s ≥ 1; `upsampling[0]`
 /// is never used by the backbone and is not built); the pyramid scratch (sort entries, sorted
 /// points and the candidate buffer of one cloud, see [`crate::pyramid::radius`]); then the
-/// backbone's regions ([`crate::backbone::plan::region`]). Later stages add theirs after these.
+/// backbone's, SEM's and transformer's regions ([`crate::backbone::plan::region`],
+/// [`crate::skeleton::plan::region`], [`crate::transformer::plan::region`]).
 pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
     let l = config.num_stages();
     let mut i = i;

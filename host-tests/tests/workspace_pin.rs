@@ -12,19 +12,19 @@ const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(),
 fn preset_workspace_bytes_are_pinned() {
     let pinned: &[(Preset, usize)] = &[
         // Pyramid 32 081 024 + backbone 211 051 008 (checked by hand for this entry)
-        // + transformer 16 107 776.
-        (Preset::GeoTransformerKitti, 259_239_808),
-        (Preset::GeoTransformer3DMatch, 258_157_120),
-        // + SEM 4 139 968; transformer 21 954 112 with 64 skeleton tokens.
-        (Preset::SpealKitti, 269_226_112),
-        (Preset::GeoTransformerKittiSmall, 90_151_360),
-        (Preset::GeoTransformer3DMatchSmall, 78_504_064),
-        (Preset::SpealKittiSmall, 92_369_728),
+        // + transformer 13 748 480.
+        (Preset::GeoTransformerKitti, 256_880_512),
+        (Preset::GeoTransformer3DMatch, 253_438_528),
+        // + SEM 4 139 968; transformer 17 235 520 with 64 skeleton tokens.
+        (Preset::SpealKitti, 264_507_520),
+        (Preset::GeoTransformerKittiSmall, 89_561_536),
+        (Preset::GeoTransformer3DMatchSmall, 77_914_240),
+        (Preset::SpealKittiSmall, 91_190_080),
     ];
     for &(p, bytes) in pinned {
         assert_eq!(workspace_bytes(&p.config(), &CAP), bytes, "{}", p.name());
     }
-    assert_eq!(KITTI_BYTES, 259_239_808);
+    assert_eq!(KITTI_BYTES, 256_880_512);
     // A LiDAR-style capacity with per-level caps.
     let lidar = Capacity::for_points(20_000)
         .with_level(1, 8_000)
@@ -33,7 +33,7 @@ fn preset_workspace_bytes_are_pinned() {
         .with_level(4, 500);
     assert_eq!(
         workspace_bytes(&ModelConfig::geotransformer_kitti(), &lidar),
-        197_418_112
+        195_058_816
     );
 }
 

@@ -24,7 +24,7 @@ pub const fn tokens(c: &ModelConfig, cap: &Capacity) -> usize {
 }
 
 /// The `i`-th transformer region, or `None` past the last. Order is the order
-/// [`crate::transformer::forward`] takes them in.
+/// `transformer::forward` takes them in.
 pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
     let l = tokens(c, cap);
     let t = &c.transformer;
