@@ -117,7 +117,7 @@ pub fn exp_fast(x: f32) -> f32 {
 }
 
 /// Softmax of a contiguous row in place with [`exp_fast`] (max subtracted; sixteen partial
-/// sums): the vectorisable variant of [`softmax`].
+/// sums): the vectorisable variant of [`softmax_strided`] on a contiguous row.
 #[inline(always)]
 pub fn softmax_fast(x: &mut [f32]) {
     const W: usize = 16;
@@ -155,12 +155,6 @@ pub fn softmax_fast(x: &mut [f32]) {
     for v in x.iter_mut() {
         *v *= inv;
     }
-}
-
-/// Softmax of a contiguous row in place.
-pub fn softmax(x: &mut [f32]) {
-    let n = x.len();
-    softmax_strided(x, 0, 1, n);
 }
 
 /// `a · b` with sixteen partial sums (one AVX-512 register, or four SSE ones; the order is
@@ -208,8 +202,8 @@ mod tests {
     fn softmax_sums_to_one_and_is_shift_invariant() {
         let mut a = [1.0f32, 2.0, 3.0, -50.0];
         let mut b = [101.0f32, 102.0, 103.0, 50.0];
-        softmax(&mut a);
-        softmax(&mut b);
+        softmax_strided(&mut a, 0, 1, 4);
+        softmax_strided(&mut b, 0, 1, 4);
         assert!((a.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         for (x, y) in a.iter().zip(&b) {
             assert!((x - y).abs() < 1e-6);
@@ -236,7 +230,8 @@ mod tests {
             2.0,
         ];
         let mut b = a;
-        softmax(&mut a);
+        let n = a.len();
+        softmax_strided(&mut a, 0, 1, n);
         softmax_fast(&mut b);
         for (x, y) in a.iter().zip(&b) {
             assert!((x - y).abs() <= 1e-6 * x.max(1e-30), "{x} vs {y}");
