@@ -4,9 +4,12 @@
 //!
 //! Like is compared with like: the discrete choices (angular and skeleton neighbours) come from
 //! the same `transformer::geometry` helpers in both implementations, with exact ties broken by
-//! index, so duplicated superpoints decide the same way. The skeleton points are each side's own
-//! `Wᵀ P̂` (equal to ~1e-7); a neighbour choice could only differ on a near-tie at that level,
-//! which continuous random weights do not produce.
+//! index, so duplicated superpoints decide the same way. The two SEMs are compared with each
+//! other; the reference transformer is then fed core's skeleton points and skeletal features,
+//! bit for bit, because GeoTransformer's expanded distance is cancellation noise near a point's
+//! own position and an ulp of a skeleton coordinate moves it (facts §8 item 22). The SEM's last
+//! layer is drawn large enough that skeleton points spread out rather than collapse onto the
+//! centroid.
 
 use proptest::prelude::*;
 use speal_core::error::{CloudId, Shortage};
@@ -39,7 +42,9 @@ fn random_state(config: &ModelConfig, seed: u64) -> StateDict {
                 .map(|i| (2.0 * i as f64 * -(10000f64.ln()) / d as f64).exp() as f32)
                 .collect()
         } else if name.ends_with(".weight") && shape.len() == 2 {
-            let scale = 1.0 / (shape[1] as f32).sqrt();
+            // The SEM logits get a wide spread (peaked convex weights, distinct skeletons).
+            let spread = if name == "sem.mlp.6.weight" { 4.0 } else { 1.0 };
+            let scale = spread / (shape[1] as f32).sqrt();
             (0..numel).map(|_| rng.next_f32() * scale).collect()
         } else if name.ends_with(".weight") && shape.len() == 1 {
             (0..numel).map(|_| 1.0 + 0.1 * rng.next_f32()).collect()
@@ -73,8 +78,8 @@ fn cloud(n: usize, c: usize, extent: f32, dup: usize, seed: u64) -> (Vec<Point>,
     (points, feats)
 }
 
-/// One cloud's SEM output: skeleton points, radii, convex weights.
-type SkeletonOut = (Vec<Point>, Vec<f32>, Vec<f32>);
+/// One cloud's SEM output: skeleton points, radii, convex weights, skeletal features.
+type SkeletonOut = (Vec<Point>, Vec<f32>, Vec<f32>, Vec<f32>);
 
 struct CoreRun {
     /// Per cloud: in_proj, every layer, out_proj (raw), normalised features.
@@ -97,9 +102,16 @@ fn run_core(
     let inputs = clouds.map(|(points, feats)| CloudInput { points, feats });
     let w = model.weights();
     let sk = skeleton::extract(config, &cap, w.sem.as_ref(), inputs, &mut carver)?;
-    let skeleton = sk
-        .as_ref()
-        .map(|s| s.map(|c| (c.points.to_vec(), c.radii.to_vec(), c.weights.to_vec())));
+    let skeleton = sk.as_ref().map(|s| {
+        s.map(|c| {
+            (
+                c.points.to_vec(),
+                c.radii.to_vec(),
+                c.weights.to_vec(),
+                c.feats.to_vec(),
+            )
+        })
+    });
     let mut observed = Vec::new();
     let out = transformer::forward(
         config,
@@ -129,9 +141,23 @@ fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
 
 fn close(name: &str, got: &[f32], want: &[f32]) -> Result<(), TestCaseError> {
     prop_assert_eq!(got.len(), want.len(), "{}: length", name);
-    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
-        let err = (g - w).abs() / w.abs().max(1.0);
-        prop_assert!(err <= TOL, "{}[{}]: core {} vs reference {}", name, i, g, w);
+    let bad: Vec<usize> = got
+        .iter()
+        .zip(want)
+        .enumerate()
+        .filter(|(_, (g, w))| (*g - *w).abs() / w.abs().max(1.0) > TOL)
+        .map(|(i, _)| i)
+        .collect();
+    if let Some(&i) = bad.first() {
+        prop_assert!(
+            false,
+            "{}[{}]: core {} vs reference {} ({} elements off)",
+            name,
+            i,
+            got[i],
+            want[i],
+            bad.len()
+        );
     }
     Ok(())
 }
@@ -148,7 +174,7 @@ fn blob_of(config: &ModelConfig, state: &StateDict) -> AlignedBytes {
 /// the hull of the superpoints (checked as that convex combination, and inside their bounding
 /// box), radii are non-negative and at most the largest superpoint-to-skeleton distance.
 fn check_sem(points: &[Point], s: &SkeletonOut) -> Result<(), TestCaseError> {
-    let (skel, radii, w) = s;
+    let (skel, radii, w, _) = s;
     let n = points.len();
     let ns = skel.len();
     prop_assert_eq!(w.len(), n * ns);
@@ -185,12 +211,19 @@ proptest! {
 
     #[test]
     fn core_matches_reference(
-        config in arb_config(),
+        mut config in arb_config(),
         sizes in (0usize..12, 0usize..12),
         extent in prop::sample::select(vec![2.0f32, 20.0, 150.0]),
         dup in prop::sample::select(vec![0usize, 3, 5]),
         seed in 0u64..1000,
     ) {
+        // LayerNorm over a handful of channels is a sign function in disguise (two channels
+        // normalise to ±1): its output is ill-conditioned and no two f32 implementations agree
+        // on it. The test keeps every normalised width at 8 or more (real models: 32 and up).
+        prop_assume!(config.transformer.hidden_dim >= 8);
+        if config.has_skeleton() {
+            config.skeleton.mlp_hidden = [16, 8];
+        }
         let c = config.coarse_channels();
         let least = (config.transformer.angle_k as usize + 1).max(config.skeleton.num_skeleton as usize);
         let (nr, ns) = (least + sizes.0, least + sizes.1);
@@ -205,6 +238,25 @@ proptest! {
         let want = head.forward(&pr, t(&fr, nr), &ps, t(&fs, ns)).unwrap();
         for mode in [EmbeddingMode::Exact, EmbeddingMode::Tabulated] {
             let got = run_core(&config, &model, [(&pr, &fr), (&ps, &fs)], mode).unwrap();
+            // The reference transformer on core's tokens and token features.
+            let tokens: Vec<(Vec<Point>, Tensor<2>)> = [(&pr, &fr), (&ps, &fs)]
+                .into_iter()
+                .enumerate()
+                .map(|(k, (p, f))| {
+                    let mut y = p.to_vec();
+                    let mut x = f.to_vec();
+                    if let Some(sk) = &got.skeleton {
+                        y.extend(&sk[k].0);
+                        x.extend(&sk[k].3);
+                    }
+                    let rows = y.len();
+                    (y, Tensor::<2>::from_data(Data::new(x, [rows, c]), &device))
+                })
+                .collect();
+            let tw = head.transformer.forward([
+                (&tokens[0].0, tokens[0].1.clone(), nr),
+                (&tokens[1].0, tokens[1].1.clone(), ns),
+            ]).unwrap();
             for (k, (w, pts)) in [(&want.ref_, &pr), (&want.src, &ps)].into_iter().enumerate() {
                 let side = ["ref", "src"][k];
                 if let Some(sk) = &got.skeleton {
@@ -216,6 +268,7 @@ proptest! {
                     check_sem(pts, &sk[k])?;
                 }
                 let cloud = [CloudId::Ref, CloudId::Src][k];
+                let w = &tw[k];
                 let mine = |what: Observed| {
                     got.observed.iter().find(|(o, c, _)| *o == what && *c == cloud).unwrap().2.clone()
                 };

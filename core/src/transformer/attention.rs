@@ -12,8 +12,9 @@ use crate::linalg::{MatMut, MatRef, gemm};
 use crate::model::layers::Linear;
 use crate::nn::{axpy, layer_norm, relu, softmax_fast};
 use crate::tensor::TensorView;
-use crate::transformer::embedding::{Embedder, RowScores, TokenGeometry};
+use crate::transformer::embedding::{Embedder, TokenGeometry};
 use crate::transformer::params::AttentionLayer;
+use crate::transformer::tables::RowScores;
 
 /// Query rows of one cross-attention block.
 pub const CROSS_BLOCK: usize = 64;

@@ -8,37 +8,38 @@
 //! * [`EmbeddingMode::Exact`]: evaluate `PE` with `sin`/`cos` and project it with the layer's
 //!   weights, as the official code does (a matrix product per row).
 //! * [`EmbeddingMode::Tabulated`]: `proj(PE(x))` (bias included) is tabulated once per forward
-//!   pass on a uniform grid over the range the input needs ([`DISTANCE_TABLE_ENTRIES`] entries
-//!   for distances and distance differences, [`ANGLE_TABLE_ENTRIES`] for angles), and rows are
-//!   read by linear interpolation. The reduction over angular neighbours (max or mean) is
-//!   applied to the interpolated projections, exactly where the official code applies it;
-//!   angles use a polynomial `atan2` (≤ 3e-7 rad). The interpolation error of a smooth `f` on
-//!   a grid of step `h` is at most `h²/8 · max|f''|`.
+//!   pass on a uniform grid over the range the input needs, and rows are read by interpolation
+//!   ([`crate::transformer::tables`]): linear for distances ([`DISTANCE_TABLE_ENTRIES`]) and
+//!   angles ([`ANGLE_TABLE_ENTRIES`]), error ≤ `h²/8 · max|f''|`; cubic Hermite with exact
+//!   slopes for the skeleton distance difference ([`DIFFERENCE_TABLE_ENTRIES`]), whose range
+//!   (sums of `k_s` distances) is wide, error ≤ `h⁴/384 · max|f⁗|`. The reduction over angular
+//!   neighbours (max or mean) is applied to the interpolated projections, exactly where the
+//!   official code applies it; angles use a polynomial `atan2` (≤ 3e-7 rad).
 //!
-//! Measured error of the tabulated mode (the golden tests and `benches/transformer.rs`):
-//! ≤ 2.8e-5 on the structure embedding of the golden cases, and on the final features ≤ 1.6e-6
-//! from the official outputs (the exact mode: 1.8e-6) — the attention and LayerNorms do not
-//! amplify it. The property tests hold both modes to 1e-4 against the reference.
+//! Measured error of the tabulated mode: ≤ 5e-6 on the structure embedding of the golden cases;
+//! on the final features 1.6e-6 from the official outputs (the exact mode: 1.8e-6), and 5e-8
+//! (N_s = 0) / 1.1e-7 (N_s = 64) from the exact mode on the full KITTI layout of the benchmark
+//! (`benches/transformer.rs`). The property tests hold both modes to 1e-4 against the
+//! reference on random layouts, clouds up to 150 m across and duplicated points.
 
 use crate::config::{ModelConfig, Reduction};
 use crate::error::{Error, Result};
 use crate::input::Point;
 use crate::linalg::dense::linear;
 use crate::linalg::{MatMut, MatRef, gemm};
-use crate::model::layers::Linear;
-use crate::nn::dot;
 use crate::transformer::geometry::{
     angle, angle_factor, angle_fast, angle_neighbors, expanded_distance, positional_encoding,
     skeleton_neighbors, sq_norms, sub,
 };
 use crate::transformer::params::TransformerWeights;
+use crate::transformer::tables::{RowScores, Tables, build_hermite_table, build_table, fill_rows};
 
 /// Entries of each distance table (GSE distances and skeleton distance differences).
-pub const DISTANCE_TABLE_ENTRIES: usize = 1024;
+pub const DISTANCE_TABLE_ENTRIES: usize = 2048;
+/// Entries of the skeleton distance-difference table (cubic Hermite: values and slopes).
+pub const DIFFERENCE_TABLE_ENTRIES: usize = 1024;
 /// Entries of each angle table (angles span `[0, 180° / σ_a]`).
-pub const ANGLE_TABLE_ENTRIES: usize = 512;
-/// Rows of `PE` encoded at a time while a table is built.
-pub const TABLE_CHUNK: usize = 64;
+pub const ANGLE_TABLE_ENTRIES: usize = 1024;
 /// Tables of a skeleton model: GSE distance and angle, skeleton distance and angle.
 pub const TABLES_WITH_SKELETON: usize = 4;
 
@@ -172,14 +173,14 @@ impl<'w> TokenGeometry<'w> {
 
 /// Scalar parameters of the embeddings.
 #[derive(Debug, Clone, Copy)]
-struct Scales {
-    sigma_d: f32,
-    factor_a: f32,
-    sigma_sd: f32,
-    factor_sa: f32,
-    k: usize,
-    ks: usize,
-    mean_a: bool,
+pub(crate) struct Scales {
+    pub(crate) sigma_d: f32,
+    pub(crate) factor_a: f32,
+    pub(crate) sigma_sd: f32,
+    pub(crate) factor_sa: f32,
+    pub(crate) k: usize,
+    pub(crate) ks: usize,
+    pub(crate) mean_a: bool,
 }
 
 impl Scales {
@@ -202,7 +203,7 @@ impl Scales {
     }
 
     /// Scalars per key in a row: `ρ, θ_1..θ_k` and, with a skeleton, `Δρ, θ^s_1..θ^s_ks`.
-    fn stride(&self) -> usize {
+    pub(crate) fn stride(&self) -> usize {
         1 + self.k + if self.ks > 0 { 1 + self.ks } else { 0 }
     }
 }
@@ -283,481 +284,10 @@ fn row_scalars_for(
     }
 }
 
-/// `proj(PE(x))` on a uniform grid `x_t = x0 + t·h`, `t < n`, read by linear interpolation.
-#[derive(Debug, Clone, Copy)]
-pub struct Table<'w> {
-    x0: f32,
-    inv_h: f32,
-    n: usize,
-    d: usize,
-    data: &'w [f32],
-}
-
-impl<'w> Table<'w> {
-    /// Grid cell of `x` (clamped to the grid): the entries `T[k]`, `T[k+1]` (adjacent, one
-    /// contiguous read) and the fraction.
-    #[inline(always)]
-    fn at(&self, x: f32) -> (&'w [f32], &'w [f32], f32) {
-        let last = (self.n - 1) as f32;
-        let t = ((x - self.x0) * self.inv_h).clamp(0.0, last);
-        let k = (t as usize).min(self.n - 2);
-        let f = t - k as f32;
-        let d = self.d;
-        let (a, b) = self.data[k * d..(k + 2) * d].split_at(d);
-        (a, b, f)
-    }
-
-    #[inline(always)]
-    fn set(&self, x: f32, out: &mut [f32]) {
-        let (a, b, f) = self.at(x);
-        for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
-            *o = a + f * (b - a);
-        }
-    }
-
-    #[inline(always)]
-    fn add(&self, x: f32, out: &mut [f32]) {
-        let (a, b, f) = self.at(x);
-        for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
-            *o += a + f * (b - a);
-        }
-    }
-
-    #[inline(always)]
-    fn max(&self, x: f32, out: &mut [f32]) {
-        let (a, b, f) = self.at(x);
-        for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
-            let v = a + f * (b - a);
-            if v > *o {
-                *o = v;
-            }
-        }
-    }
-}
-
-/// Builds `proj(PE(x))` over `[x0, x1]` with `n` entries into `data` (`n × d`).
-#[allow(clippy::too_many_arguments)]
-fn build_table<'w>(
-    x0: f32,
-    x1: f32,
-    n: usize,
-    div_term: &[f32],
-    proj: &Linear<'_>,
-    chunk: &mut [f32],
-    widen: &mut [f32],
-    data: &'w mut [f32],
-) -> Result<Table<'w>> {
-    let d = 2 * div_term.len();
-    let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
-    let h = (x1 - x0) / (n - 1) as f32;
-    let data = data.get_mut(..n * d).ok_or(Error::Internal)?;
-    let mut t0 = 0;
-    while t0 < n {
-        let t1 = (t0 + TABLE_CHUNK).min(n);
-        let rows = t1 - t0;
-        let pe = chunk.get_mut(..rows * d).ok_or(Error::Internal)?;
-        for (r, row) in pe.chunks_exact_mut(d).enumerate() {
-            positional_encoding(x0 + (t0 + r) as f32 * h, div_term, row);
-        }
-        linear(
-            pe,
-            rows,
-            d,
-            &proj.weight,
-            &proj.bias,
-            d,
-            &mut data[t0 * d..t1 * d],
-            widen,
-        )?;
-        t0 = t1;
-    }
-    Ok(Table {
-        x0,
-        inv_h: 1.0 / h,
-        n,
-        d,
-        data,
-    })
-}
-
-/// The four tables of the tabulated mode (the skeleton pair only for skeleton models).
-#[derive(Debug, Clone, Copy)]
-struct Tables<'w> {
-    dist: Table<'w>,
-    angle: Table<'w>,
-    skel: Option<(Table<'w>, Table<'w>)>,
-}
-
-/// Tabulated rows of one query: `g[j] = T_d(ρ_j) + reduce_m T_a(θ_jm)` and, with a skeleton,
-/// `s[j] = T^s_d(Δρ_j) + mean_x T^s_a(θ^s_jx)` for every key `j`.
-///
-/// With `rs`, every finished row is also dotted with the folded queries right away (while it
-/// is in L1): `scores[j·H + h] += up_h · g[j]` and `+= us_h · s[j]`; `g` is then only one row
-/// of scratch (its first `d` floats), as `r^p` is not needed afterwards.
-#[inline(always)]
-fn fill_rows_generic(
-    t: &Tables<'_>,
-    sc: &Scales,
-    scalars: &[f32],
-    d: usize,
-    g: &mut [f32],
-    s: Option<&mut [f32]>,
-    mut rs: Option<&mut RowScores<'_>>,
-) {
-    if let Some(rs) = rs.as_deref_mut()
-        && fused_fits(sc, d, rs.heads)
-    {
-        fused_rows(t, sc, scalars, d, s, rs);
-        return;
-    }
-    let st = sc.stride();
-    let inv_k = 1.0 / sc.k as f32;
-    for (j, x) in scalars.chunks_exact(st).enumerate() {
-        // Scoring consumes each r^p row at once: one L1-resident slot serves every key.
-        let slot = if rs.is_some() { 0 } else { j };
-        let row = &mut g[slot * d..(slot + 1) * d];
-        t.angle.set(x[1], row);
-        for m in 1..sc.k {
-            if sc.mean_a {
-                t.angle.add(x[1 + m], row);
-            } else {
-                t.angle.max(x[1 + m], row);
-            }
-        }
-        if sc.mean_a {
-            for v in row.iter_mut() {
-                *v *= inv_k;
-            }
-        }
-        t.dist.add(x[0], row);
-        if let Some(rs) = rs.as_deref_mut() {
-            rs.accumulate(j, rs.up, row);
-        }
-    }
-    if let (Some(s), Some((td, ta))) = (s, &t.skel) {
-        let inv_ks = 1.0 / sc.ks as f32;
-        let base = 1 + sc.k;
-        for (j, (row, x)) in s
-            .chunks_exact_mut(d)
-            .zip(scalars.chunks_exact(st))
-            .enumerate()
-        {
-            ta.set(x[base + 1], row);
-            for xx in 1..sc.ks {
-                ta.add(x[base + 1 + xx], row);
-            }
-            for v in row.iter_mut() {
-                *v *= inv_ks;
-            }
-            td.add(x[base], row);
-            if let Some(rs) = rs.as_deref_mut()
-                && let Some(us) = rs.us
-            {
-                rs.accumulate(j, us, row);
-            }
-        }
-    }
-}
-
-/// Lanes of the fused kernel (one AVX-512 register).
-const LANES: usize = 16;
-/// Most heads, angular neighbours and skeleton neighbours the fused kernel handles.
-const FUSED_MAX: usize = 8;
-
-fn fused_fits(sc: &Scales, d: usize, heads: usize) -> bool {
-    d.is_multiple_of(LANES) && heads <= FUSED_MAX && sc.k <= FUSED_MAX && sc.ks <= FUSED_MAX
-}
-
-/// One interpolated table row: `a + f (b − a)` for the lanes at `c`.
-#[inline(always)]
-fn lerp_lanes(cell: &(&[f32], &[f32], f32), c: usize, out: &mut [f32; LANES]) {
-    let (a, b, f) = (&cell.0[c..c + LANES], &cell.1[c..c + LANES], cell.2);
-    for l in 0..LANES {
-        out[l] = a[l] + f * (b[l] - a[l]);
-    }
-}
-
-/// The scoring path of [`fill_rows_generic`] with every per-key step fused over one register
-/// of channels: the interpolations, the reduction and the head dot products stay in
-/// registers, and only `r^s` (needed for `E′`) is stored. Same operations in the same order
-/// as the unfused path, so the same results. Dispatches on the head count so the per-head
-/// accumulators are registers.
-#[inline(always)]
-fn fused_rows(
-    t: &Tables<'_>,
-    sc: &Scales,
-    scalars: &[f32],
-    d: usize,
-    s: Option<&mut [f32]>,
-    rs: &mut RowScores<'_>,
-) {
-    match (rs.heads, sc.mean_a) {
-        (1, false) => fused_gse::<1, false>(t, sc, scalars, d, rs),
-        (2, false) => fused_gse::<2, false>(t, sc, scalars, d, rs),
-        (4, false) => fused_gse::<4, false>(t, sc, scalars, d, rs),
-        (8, false) => fused_gse::<8, false>(t, sc, scalars, d, rs),
-        (1, true) => fused_gse::<1, true>(t, sc, scalars, d, rs),
-        (2, true) => fused_gse::<2, true>(t, sc, scalars, d, rs),
-        (4, true) => fused_gse::<4, true>(t, sc, scalars, d, rs),
-        (8, true) => fused_gse::<8, true>(t, sc, scalars, d, rs),
-        _ => fused_gse_any(t, sc, scalars, d, rs),
-    }
-    if let (Some(s), Some(_)) = (s, rs.us) {
-        match rs.heads {
-            1 => fused_skel::<1>(t, sc, scalars, d, s, rs),
-            2 => fused_skel::<2>(t, sc, scalars, d, s, rs),
-            4 => fused_skel::<4>(t, sc, scalars, d, s, rs),
-            8 => fused_skel::<8>(t, sc, scalars, d, s, rs),
-            _ => fused_skel_any(t, sc, scalars, d, s, rs),
-        }
-    }
-}
-
-/// Halving reduction of one lane register, the order of [`crate::nn::dot`].
-#[inline(always)]
-fn reduce_lanes(acc: &mut [f32; LANES]) -> f32 {
-    let mut w = LANES;
-    while w > 1 {
-        w /= 2;
-        for l in 0..w {
-            acc[l] += acc[l + w];
-        }
-    }
-    acc[0]
-}
-
-type Cell<'a> = (&'a [f32], &'a [f32], f32);
-
-/// `e ← reduce_m lerp(cells[m])` over lanes at `c` (max, or mean when `MEAN`).
-#[inline(always)]
-fn reduce_cells<const MEAN: bool>(cells: &[Cell<'_>], c: usize, inv: f32, e: &mut [f32; LANES]) {
-    let mut v = [0.0f32; LANES];
-    lerp_lanes(&cells[0], c, e);
-    for cell in &cells[1..] {
-        lerp_lanes(cell, c, &mut v);
-        for l in 0..LANES {
-            if MEAN {
-                e[l] += v[l];
-            } else if v[l] > e[l] {
-                e[l] = v[l];
-            }
-        }
-    }
-    if MEAN {
-        for x in e.iter_mut() {
-            *x *= inv;
-        }
-    }
-}
-
-#[inline(always)]
-fn fused_gse<const H: usize, const MEAN: bool>(
-    t: &Tables<'_>,
-    sc: &Scales,
-    scalars: &[f32],
-    d: usize,
-    rs: &mut RowScores<'_>,
-) {
-    let st = sc.stride();
-    let inv_k = 1.0 / sc.k as f32;
-    let empty: Cell<'_> = (&[], &[], 0.0);
-    let mut cells = [empty; FUSED_MAX];
-    let up = &rs.up[..H * d];
-    for (j, x) in scalars.chunks_exact(st).enumerate() {
-        let dist = t.dist.at(x[0]);
-        for m in 0..sc.k {
-            cells[m] = t.angle.at(x[1 + m]);
-        }
-        let mut acc = [[0.0f32; LANES]; H];
-        let mut e = [0.0f32; LANES];
-        let mut v = [0.0f32; LANES];
-        for c in (0..d).step_by(LANES) {
-            reduce_cells::<MEAN>(&cells[..sc.k], c, inv_k, &mut e);
-            lerp_lanes(&dist, c, &mut v);
-            for l in 0..LANES {
-                e[l] += v[l];
-            }
-            for (h, a) in acc.iter_mut().enumerate() {
-                let u = &up[h * d + c..h * d + c + LANES];
-                for l in 0..LANES {
-                    a[l] += u[l] * e[l];
-                }
-            }
-        }
-        let out = &mut rs.scores[j * H..(j + 1) * H];
-        for (o, a) in out.iter_mut().zip(acc.iter_mut()) {
-            *o += reduce_lanes(a);
-        }
-    }
-}
-
-fn fused_gse_any(t: &Tables<'_>, sc: &Scales, scalars: &[f32], d: usize, rs: &mut RowScores<'_>) {
-    // Rare layouts (more than 8 heads, or a head count not a power of two): one head at a
-    // time through the same kernel.
-    let heads = rs.heads;
-    for h in 0..heads {
-        let mut one = [0.0f32; 1];
-        let l = scalars.len() / sc.stride();
-        for j in 0..l {
-            one[0] = rs.scores[j * heads + h];
-            let mut sub = RowScores {
-                up: &rs.up[h * d..(h + 1) * d],
-                us: None,
-                heads: 1,
-                scores: &mut one,
-            };
-            let x = &scalars[j * sc.stride()..(j + 1) * sc.stride()];
-            if sc.mean_a {
-                fused_gse::<1, true>(t, sc, x, d, &mut sub);
-            } else {
-                fused_gse::<1, false>(t, sc, x, d, &mut sub);
-            }
-            rs.scores[j * heads + h] = one[0];
-        }
-    }
-}
-
-#[inline(always)]
-fn fused_skel<const H: usize>(
-    t: &Tables<'_>,
-    sc: &Scales,
-    scalars: &[f32],
-    d: usize,
-    s: &mut [f32],
-    rs: &mut RowScores<'_>,
-) {
-    let Some((td, ta)) = &t.skel else { return };
-    let Some(us) = rs.us else { return };
-    let us = &us[..H * d];
-    let st = sc.stride();
-    let inv_ks = 1.0 / sc.ks as f32;
-    let base = 1 + sc.k;
-    let empty: Cell<'_> = (&[], &[], 0.0);
-    let mut cells = [empty; FUSED_MAX];
-    for (j, (row, x)) in s
-        .chunks_exact_mut(d)
-        .zip(scalars.chunks_exact(st))
-        .enumerate()
-    {
-        let dist = td.at(x[base]);
-        for xx in 0..sc.ks {
-            cells[xx] = ta.at(x[base + 1 + xx]);
-        }
-        let mut acc = [[0.0f32; LANES]; H];
-        let mut e = [0.0f32; LANES];
-        let mut v = [0.0f32; LANES];
-        for c in (0..d).step_by(LANES) {
-            reduce_cells::<true>(&cells[..sc.ks], c, inv_ks, &mut e);
-            lerp_lanes(&dist, c, &mut v);
-            for l in 0..LANES {
-                e[l] += v[l];
-            }
-            row[c..c + LANES].copy_from_slice(&e);
-            for (h, a) in acc.iter_mut().enumerate() {
-                let u = &us[h * d + c..h * d + c + LANES];
-                for l in 0..LANES {
-                    a[l] += u[l] * e[l];
-                }
-            }
-        }
-        let out = &mut rs.scores[j * H..(j + 1) * H];
-        for (o, a) in out.iter_mut().zip(acc.iter_mut()) {
-            *o += reduce_lanes(a);
-        }
-    }
-}
-
-fn fused_skel_any(
-    t: &Tables<'_>,
-    sc: &Scales,
-    scalars: &[f32],
-    d: usize,
-    s: &mut [f32],
-    rs: &mut RowScores<'_>,
-) {
-    let heads = rs.heads;
-    let Some(us) = rs.us else { return };
-    let st = sc.stride();
-    for h in 0..heads {
-        let mut one = [0.0f32; 1];
-        for (j, row) in s.chunks_exact_mut(d).enumerate() {
-            one[0] = rs.scores[j * heads + h];
-            let mut sub = RowScores {
-                up: &[],
-                us: Some(&us[h * d..(h + 1) * d]),
-                heads: 1,
-                scores: &mut one,
-            };
-            fused_skel::<1>(t, sc, &scalars[j * st..(j + 1) * st], d, row, &mut sub);
-            rs.scores[j * heads + h] = one[0];
-        }
-    }
-}
-
-/// Folded queries of one query row and the scores (`L × H`) they add to (see
-/// [`Embedder::scores`]).
-#[derive(Debug)]
-pub struct RowScores<'r> {
-    /// `W_p,hᵀ q_h` per head, `H × d`.
-    pub up: &'r [f32],
-    /// `W_s,hᵀ q_h` per head, `H × d` (skeleton models).
-    pub us: Option<&'r [f32]>,
-    /// Heads H.
-    pub heads: usize,
-    /// Scores, `L × H`, accumulated into.
-    pub scores: &'r mut [f32],
-}
-
-impl RowScores<'_> {
-    #[inline(always)]
-    fn accumulate(&mut self, j: usize, u: &[f32], row: &[f32]) {
-        let d = row.len();
-        let sc = &mut self.scores[j * self.heads..(j + 1) * self.heads];
-        for (h, v) in sc.iter_mut().enumerate() {
-            *v += dot(&u[h * d..(h + 1) * d], row);
-        }
-    }
-}
-
-/// [`fill_rows_generic`] compiled for the widest vector unit the host has. The arithmetic is
-/// the same expression tree in every variant (no contraction into fused multiply-adds), so
-/// the results are bit-identical; only the vector width differs.
-fn fill_rows(
-    t: &Tables<'_>,
-    sc: &Scales,
-    scalars: &[f32],
-    d: usize,
-    g: &mut [f32],
-    s: Option<&mut [f32]>,
-    rs: Option<&mut RowScores<'_>>,
-) {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: AVX-512F is present (checked just above); the function has no other
-            // precondition.
-            #[allow(unsafe_code)]
-            unsafe {
-                wide::fill_rows_avx512(t, sc, scalars, d, g, s, rs)
-            };
-            return;
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 is present (checked just above); no other precondition.
-            #[allow(unsafe_code)]
-            unsafe {
-                wide::fill_rows_avx2(t, sc, scalars, d, g, s, rs)
-            };
-            return;
-        }
-    }
-    fill_rows_generic(t, sc, scalars, d, g, s, rs)
-}
-
-/// Wide-vector builds of the row kernel for std x86-64 hosts (selected at run time).
+/// Wide-vector builds of [`row_scalars`] for std x86-64 hosts (selected at run time).
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod wide {
-    use super::{Result, RowScores, Scales, Tables, TokenGeometry, fill_rows_generic, row_scalars};
+    use super::{Result, Scales, TokenGeometry, row_scalars};
 
     #[target_feature(enable = "avx512f")]
     pub(super) fn row_scalars_avx512(
@@ -777,32 +307,6 @@ mod wide {
         out: &mut [f32],
     ) -> Result<()> {
         row_scalars::<true>(geo, sc, i, out)
-    }
-
-    #[target_feature(enable = "avx512f")]
-    pub(super) fn fill_rows_avx512(
-        t: &Tables<'_>,
-        sc: &Scales,
-        scalars: &[f32],
-        d: usize,
-        g: &mut [f32],
-        s: Option<&mut [f32]>,
-        rs: Option<&mut RowScores<'_>>,
-    ) {
-        fill_rows_generic(t, sc, scalars, d, g, s, rs)
-    }
-
-    #[target_feature(enable = "avx2")]
-    pub(super) fn fill_rows_avx2(
-        t: &Tables<'_>,
-        sc: &Scales,
-        scalars: &[f32],
-        d: usize,
-        g: &mut [f32],
-        s: Option<&mut [f32]>,
-        rs: Option<&mut RowScores<'_>>,
-    ) {
-        fill_rows_generic(t, sc, scalars, d, g, s, rs)
     }
 }
 
@@ -853,7 +357,7 @@ pub const fn table_elems(config: &ModelConfig) -> usize {
     let d = config.transformer.hidden_dim as usize;
     let per = DISTANCE_TABLE_ENTRIES + ANGLE_TABLE_ENTRIES;
     if config.skeleton.num_skeleton > 0 {
-        2 * per * d
+        (per + 2 * DIFFERENCE_TABLE_ENTRIES + ANGLE_TABLE_ENTRIES) * d
     } else {
         per * d
     }
@@ -931,7 +435,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
                 let skel = match &weights.skeleton_embedding {
                     Some(s) => {
                         let (sd, rest) = rest
-                            .split_at_mut_checked(DISTANCE_TABLE_ENTRIES * d)
+                            .split_at_mut_checked(2 * DIFFERENCE_TABLE_ENTRIES * d)
                             .ok_or(Error::Internal)?;
                         let sa = rest
                             .get_mut(..ANGLE_TABLE_ENTRIES * d)
@@ -939,10 +443,10 @@ impl<'a, 'w> Embedder<'a, 'w> {
                         let span = geos[0].rho_span().max(geos[1].rho_span());
                         let x = span / sc.sigma_sd * (1.0 + 1e-4) + 1e-6;
                         Some((
-                            build_table(
+                            build_hermite_table(
                                 -x,
                                 x,
-                                DISTANCE_TABLE_ENTRIES,
+                                DIFFERENCE_TABLE_ENTRIES,
                                 div,
                                 &s.proj_d,
                                 exact.pe,

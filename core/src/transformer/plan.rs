@@ -5,7 +5,8 @@
 use crate::backbone::plan::WIDEN_COLS;
 use crate::config::ModelConfig;
 use crate::transformer::attention::CROSS_BLOCK;
-use crate::transformer::embedding::{TABLE_CHUNK, scalar_stride, table_elems};
+use crate::transformer::embedding::{scalar_stride, table_elems};
+use crate::transformer::tables::TABLE_CHUNK;
 use crate::workspace::{Capacity, Region};
 
 const F32: usize = 4;

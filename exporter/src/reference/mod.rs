@@ -35,7 +35,9 @@ pub use embedding::{EmbeddingProjections, sinusoidal};
 pub use kpconv::KpConv;
 pub use pyramid::PyramidTensors;
 pub use sem::{Sem, SemOutput};
-pub use transformer::{AttentionLayer, CloudCoarse, CoarseHead, CoarseOutput, Transformer};
+pub use transformer::{
+    AttentionLayer, CloudCoarse, CloudTokens, CoarseHead, CoarseOutput, Transformer,
+};
 
 use burn::module::Param;
 use burn::tensor::{Device, Tensor, TensorData};

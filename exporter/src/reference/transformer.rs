@@ -252,11 +252,16 @@ pub struct Transformer {
 }
 
 /// Transformer outputs of one cloud.
-struct CloudTokens {
-    in_proj: Tensor<2>,
-    layers: Vec<Tensor<2>>,
-    feats_raw: Tensor<2>,
-    feats: Tensor<2>,
+#[derive(Debug, Clone)]
+pub struct CloudTokens {
+    /// `in_proj` output, `L × d`.
+    pub in_proj: Tensor<2>,
+    /// Output of each block, `L × d`.
+    pub layers: Vec<Tensor<2>>,
+    /// `out_proj` output, `L × output_dim`.
+    pub feats_raw: Tensor<2>,
+    /// L2-normalised features.
+    pub feats: Tensor<2>,
 }
 
 /// Running state of one cloud through the blocks.
@@ -389,8 +394,12 @@ impl Transformer {
     }
 
     /// Runs the blocks on both clouds (facts §4.1, spec §3): `feats` are the `[L, C_c]` token
-    /// features `[F̂; F̂_s]`, `n` the superpoint count of each cloud.
-    fn forward(&self, clouds: [(&[[f32; 3]], Tensor<2>, usize); 2]) -> Result<[CloudTokens; 2]> {
+    /// features `[F̂; F̂_s]`, `n` the superpoint count of each cloud (the rest of the tokens are
+    /// skeleton points, in order).
+    pub fn forward(
+        &self,
+        clouds: [(&[[f32; 3]], Tensor<2>, usize); 2],
+    ) -> Result<[CloudTokens; 2]> {
         let mut in_proj = Vec::with_capacity(2);
         let mut states = Vec::with_capacity(2);
         for (tokens, feats, n) in clouds {
