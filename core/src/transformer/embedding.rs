@@ -16,7 +16,7 @@
 //!   neighbours (max or mean) is applied to the interpolated projections, exactly where the
 //!   official code applies it; angles use a polynomial `atan2` (≤ 3e-7 rad).
 //!
-//! Measured error of the tabulated mode: ≤ 5e-6 on the structure embedding of the golden cases;
+//! Measured error of the tabulated mode: ≤ 7e-6 on the structure embedding of the golden cases;
 //! on the final features 1.6e-6 from the official outputs (the exact mode: 1.8e-6), and 5e-8
 //! (N_s = 0) / 1.1e-7 (N_s = 64) from the exact mode on the full KITTI layout of the benchmark
 //! (`benches/transformer.rs`). The property tests hold both modes to 1e-4 against the
