@@ -220,7 +220,10 @@ proptest! {
         // LayerNorm over a handful of channels is a sign function in disguise (two channels
         // normalise to ±1): its output is ill-conditioned and no two f32 implementations agree
         // on it. The test keeps every normalised width at 8 or more (real models: 32 and up).
-        prop_assume!(config.transformer.hidden_dim >= 8);
+        let t = &mut config.transformer;
+        if t.hidden_dim < 8 {
+            t.hidden_dim = 8 * t.num_heads as u16;
+        }
         if config.has_skeleton() {
             config.skeleton.mlp_hidden = [16, 8];
         }

@@ -12,19 +12,19 @@ const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(),
 fn preset_workspace_bytes_are_pinned() {
     let pinned: &[(Preset, usize)] = &[
         // Pyramid 32 081 024 + backbone 211 051 008 (checked by hand for this entry)
-        // + transformer 14 534 912.
-        (Preset::GeoTransformerKitti, 257_666_944),
-        (Preset::GeoTransformer3DMatch, 255_011_392),
-        // + SEM 4 139 968; transformer 18 808 384 with 64 skeleton tokens.
-        (Preset::SpealKitti, 266_080_384),
-        (Preset::GeoTransformerKittiSmall, 89_758_144),
-        (Preset::GeoTransformer3DMatchSmall, 78_110_848),
-        (Preset::SpealKittiSmall, 91_583_296),
+        // + transformer 13 748 480.
+        (Preset::GeoTransformerKitti, 256_880_512),
+        (Preset::GeoTransformer3DMatch, 253_438_528),
+        // + SEM 4 139 968; transformer 17 759 808 with 64 skeleton tokens.
+        (Preset::SpealKitti, 265_031_808),
+        (Preset::GeoTransformerKittiSmall, 89_561_536),
+        (Preset::GeoTransformer3DMatchSmall, 77_914_240),
+        (Preset::SpealKittiSmall, 91_321_152),
     ];
     for &(p, bytes) in pinned {
         assert_eq!(workspace_bytes(&p.config(), &CAP), bytes, "{}", p.name());
     }
-    assert_eq!(KITTI_BYTES, 257_666_944);
+    assert_eq!(KITTI_BYTES, 256_880_512);
     // A LiDAR-style capacity with per-level caps.
     let lidar = Capacity::for_points(20_000)
         .with_level(1, 8_000)
@@ -33,7 +33,7 @@ fn preset_workspace_bytes_are_pinned() {
         .with_level(4, 500);
     assert_eq!(
         workspace_bytes(&ModelConfig::geotransformer_kitti(), &lidar),
-        195_845_248
+        195_058_816
     );
 }
 

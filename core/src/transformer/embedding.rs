@@ -16,7 +16,7 @@
 //!   neighbours (max or mean) is applied to the interpolated projections, exactly where the
 //!   official code applies it; angles use a polynomial `atan2` (≤ 3e-7 rad).
 //!
-//! Measured error of the tabulated mode: ≤ 7e-6 on the structure embedding of the golden cases;
+//! Measured error of the tabulated mode: ≤ 2.8e-5 on the structure embedding of the golden cases;
 //! on the final features 1.6e-6 from the official outputs (the exact mode: 1.8e-6), and 5e-8
 //! (N_s = 0) / 1.1e-7 (N_s = 64) from the exact mode on the full KITTI layout of the benchmark
 //! (`benches/transformer.rs`). The property tests hold both modes to 1e-4 against the
@@ -35,11 +35,11 @@ use crate::transformer::params::TransformerWeights;
 use crate::transformer::tables::{RowScores, Tables, build_hermite_table, build_table, fill_rows};
 
 /// Entries of each distance table (GSE distances and skeleton distance differences).
-pub const DISTANCE_TABLE_ENTRIES: usize = 2048;
+pub const DISTANCE_TABLE_ENTRIES: usize = 1024;
 /// Entries of the skeleton distance-difference table (cubic Hermite: values and slopes).
 pub const DIFFERENCE_TABLE_ENTRIES: usize = 1024;
 /// Entries of each angle table (angles span `[0, 180° / σ_a]`).
-pub const ANGLE_TABLE_ENTRIES: usize = 1024;
+pub const ANGLE_TABLE_ENTRIES: usize = 512;
 /// Tables of a skeleton model: GSE distance and angle, skeleton distance and angle.
 pub const TABLES_WITH_SKELETON: usize = 4;
 
