@@ -234,6 +234,22 @@ pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Re
     })
 }
 
+/// Bytes of all regions a stage plan lists, each padded to [`REGION_ALIGN`] (`const`: function
+/// pointers cannot be called there, so each plan expands this).
+macro_rules! plan_bytes {
+    ($plan:path, $config:expr, $cap:expr) => {{
+        let a = $crate::workspace::REGION_ALIGN;
+        let mut total = 0;
+        let mut i = 0;
+        while let Some(reg) = $plan($config, $cap, i) {
+            total += reg.bytes.div_ceil(a) * a;
+            i += 1;
+        }
+        total
+    }};
+}
+pub(crate) use plan_bytes;
+
 /// Number of regions a stage plan lists (`const`: function pointers cannot be called there).
 macro_rules! region_count {
     ($plan:path, $config:expr, $cap:expr) => {{

@@ -98,3 +98,42 @@ pub fn arb_config() -> impl Strategy<Value = ModelConfig> {
         )
         .prop_filter("valid", |c| c.validate().is_ok())
 }
+
+/// A random state dict of `config`'s schema, scaled like PyTorch's initialisation (linear
+/// weights uniform in ±1/√fan_in, norms near 1, small biases, the exact `div_term` buffer);
+/// the SEM's logit layer `sem.mlp.6` is scaled by `sem_logit_spread` more.
+pub fn random_state(
+    config: &ModelConfig,
+    seed: u64,
+    sem_logit_spread: f32,
+) -> speal_exporter::import::StateDict {
+    use speal_exporter::import::{StateDict, TensorData, validate::dims};
+    let mut rng = speal_exporter::blob::SplitMix64(seed);
+    let mut state = StateDict::default();
+    let d = config.transformer.hidden_dim as usize;
+    speal_core::model::schema::for_each_tensor(config, |key, shape| {
+        let name = key.to_string();
+        let shape = dims(&shape);
+        let numel: usize = shape.iter().product();
+        let values: Vec<f32> = if name.ends_with("div_term") {
+            (0..numel)
+                .map(|i| (2.0 * i as f64 * -(10000f64.ln()) / d as f64).exp() as f32)
+                .collect()
+        } else if name.ends_with(".weight") && shape.len() == 2 {
+            let spread = if name == "sem.mlp.6.weight" {
+                sem_logit_spread
+            } else {
+                1.0
+            };
+            let scale = spread / (shape[1] as f32).sqrt();
+            (0..numel).map(|_| rng.next_f32() * scale).collect()
+        } else if name.ends_with(".weight") && shape.len() == 1 {
+            (0..numel).map(|_| 1.0 + 0.1 * rng.next_f32()).collect()
+        } else {
+            (0..numel).map(|_| 0.1 * rng.next_f32()).collect()
+        };
+        state.tensors.insert(name, TensorData { shape, values });
+    })
+    .expect("the schema of a valid configuration");
+    state
+}

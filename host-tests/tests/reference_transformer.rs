@@ -7,15 +7,14 @@ use speal_core::Preset;
 use speal_core::config::Reduction;
 use speal_core::model::schema::for_each_tensor;
 use speal_exporter::blob::SplitMix64;
-use speal_exporter::import::validate::dims;
-use speal_exporter::import::{StateDict, TensorData, read_safetensors};
+use speal_exporter::import::read_safetensors;
 use speal_exporter::reference::burn::module::{Module, ModuleVisitor, Param};
 use speal_exporter::reference::burn::tensor::{Device, Tensor, TensorData as Data};
 use speal_exporter::reference::{
     CoarseHead, CoarseOutput, ReferenceError, autodiff_device, plain_device,
 };
 use speal_host_tests::golden::{Array, Golden};
-use speal_host_tests::golden_config;
+use speal_host_tests::{golden_config, random_state};
 
 /// Element-wise tolerance: |a − b| ≤ TOL · max(1, |b|).
 const TOL: f32 = 1e-4;
@@ -139,31 +138,6 @@ fn threedmatch_small_transformer_matches_golden() {
 }
 
 /// A state dict for `config` with fan-in-scaled random weights and the true `div_term`.
-fn random_state(config: &ModelConfig, seed: u64) -> StateDict {
-    let mut rng = SplitMix64(seed);
-    let mut state = StateDict::default();
-    let d = config.transformer.hidden_dim as usize;
-    for_each_tensor(config, |key, shape| {
-        let name = key.to_string();
-        let shape = dims(&shape);
-        let numel: usize = shape.iter().product();
-        let values: Vec<f32> = if name.ends_with("div_term") {
-            (0..numel)
-                .map(|i| (2.0 * i as f64 * -(10000f64.ln()) / d as f64).exp() as f32)
-                .collect()
-        } else if name.ends_with(".weight") && shape.len() == 2 {
-            let scale = 1.0 / (shape[1] as f32).sqrt();
-            (0..numel).map(|_| rng.next_f32() * scale).collect()
-        } else if name.ends_with(".weight") && shape.len() == 1 {
-            (0..numel).map(|_| 1.0 + 0.1 * rng.next_f32()).collect()
-        } else {
-            (0..numel).map(|_| 0.1 * rng.next_f32()).collect()
-        };
-        state.tensors.insert(name, TensorData { shape, values });
-    })
-    .unwrap();
-    state
-}
 
 /// `n` points in a 20 m box and `[n, c]` non-negative features.
 fn random_cloud(n: usize, c: usize, seed: u64) -> (Vec<[f32; 3]>, Vec<f32>) {
@@ -218,7 +192,7 @@ fn assert_unit_rows(name: &str, feats: &Tensor<2>) {
 fn skeleton_model_runs_with_sem_invariants() {
     let config = skeleton_config();
     let ns = config.skeleton.num_skeleton as usize;
-    let state = random_state(&config, 7);
+    let state = random_state(&config, 7, 1.0);
     let device = plain_device();
     let model = CoarseHead::load(&config, &state, &device).unwrap();
     let sizes = (40, 36);
@@ -293,7 +267,7 @@ fn skeleton_model_runs_with_sem_invariants() {
 #[test]
 fn degenerate_inputs_are_errors() {
     let config = skeleton_config();
-    let state = random_state(&config, 7);
+    let state = random_state(&config, 7, 1.0);
     let device = plain_device();
     let model = CoarseHead::load(&config, &state, &device).unwrap();
     let k = config.transformer.angle_k as usize;
@@ -325,7 +299,7 @@ fn degenerate_inputs_are_errors() {
 
     // Without the skeleton branch only angle_k + 1 superpoints are needed.
     let plain = Preset::GeoTransformerKittiSmall.config();
-    let model = CoarseHead::load(&plain, &random_state(&plain, 5), &device).unwrap();
+    let model = CoarseHead::load(&plain, &random_state(&plain, 5, 1.0), &device).unwrap();
     run(&model, &plain, (k + 1, k + 1), &device).unwrap();
     assert!(matches!(
         run(&model, &plain, (k, 10), &device),
@@ -342,7 +316,7 @@ fn mean_reduction_and_no_skeleton_run() {
     ] {
         let mut config = preset.config();
         config.transformer.reduction_a = reduction;
-        let model = CoarseHead::load(&config, &random_state(&config, 9), &device).unwrap();
+        let model = CoarseHead::load(&config, &random_state(&config, 9, 1.0), &device).unwrap();
         let out = run(&model, &config, (25, 30), &device).unwrap();
         assert_unit_rows("ref", &out.ref_.feats);
         assert_unit_rows("src", &out.src.feats);
@@ -389,7 +363,7 @@ impl ModuleVisitor for GradCheck<'_> {
 #[test]
 fn gradients_reach_every_sem_and_transformer_parameter() {
     let config = skeleton_config();
-    let state = random_state(&config, 21);
+    let state = random_state(&config, 21, 1.0);
     let device = autodiff_device();
     let model = CoarseHead::load(&config, &state, &device).unwrap();
     let out = run(&model, &config, (30, 28), &device).unwrap();
@@ -662,7 +636,7 @@ fn skeleton_blocks_match_naive_spec() {
     let config = skeleton_config();
     let t = &config.transformer;
     assert!(!t.blocks.as_slice().is_empty());
-    let state = random_state(&config, 31);
+    let state = random_state(&config, 31, 1.0);
     let device = plain_device();
     let model = CoarseHead::load(&config, &state, &device).unwrap();
     let sizes = (20, 18);
@@ -774,7 +748,7 @@ fn skeleton_blocks_match_naive_spec() {
 #[test]
 fn sem_matches_naive_spec() {
     let config = skeleton_config();
-    let state = random_state(&config, 41);
+    let state = random_state(&config, 41, 1.0);
     let device = plain_device();
     let model = CoarseHead::load(&config, &state, &device).unwrap();
     let sem = model.sem.as_ref().unwrap();

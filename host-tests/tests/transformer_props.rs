@@ -14,48 +14,18 @@
 use proptest::prelude::*;
 use speal_core::error::{CloudId, Shortage};
 use speal_core::input::Point;
-use speal_core::model::schema::for_each_tensor;
 use speal_core::tensor::DType;
 use speal_core::transformer::{self, CloudInput, EmbeddingMode, Observed, plan};
 use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Error, Model, ModelConfig, skeleton};
 use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
-use speal_exporter::import::validate::dims;
-use speal_exporter::import::{StateDict, TensorData};
+use speal_exporter::import::StateDict;
 use speal_exporter::reference::burn::tensor::{Tensor, TensorData as Data};
 use speal_exporter::reference::{CoarseHead, plain_device};
-use speal_host_tests::arb_config;
+use speal_host_tests::{arb_config, random_state};
 
 /// Element-wise tolerance |a − b| ≤ TOL·max(1, |b|): the documented bound of both modes.
 const TOL: f32 = 1e-4;
-
-fn random_state(config: &ModelConfig, seed: u64) -> StateDict {
-    let mut rng = SplitMix64(seed);
-    let mut state = StateDict::default();
-    let d = config.transformer.hidden_dim as usize;
-    for_each_tensor(config, |key, shape| {
-        let name = key.to_string();
-        let shape = dims(&shape);
-        let numel: usize = shape.iter().product();
-        let values: Vec<f32> = if name.ends_with("div_term") {
-            (0..numel)
-                .map(|i| (2.0 * i as f64 * -(10000f64.ln()) / d as f64).exp() as f32)
-                .collect()
-        } else if name.ends_with(".weight") && shape.len() == 2 {
-            // The SEM logits get a wide spread (peaked convex weights, distinct skeletons).
-            let spread = if name == "sem.mlp.6.weight" { 4.0 } else { 1.0 };
-            let scale = spread / (shape[1] as f32).sqrt();
-            (0..numel).map(|_| rng.next_f32() * scale).collect()
-        } else if name.ends_with(".weight") && shape.len() == 1 {
-            (0..numel).map(|_| 1.0 + 0.1 * rng.next_f32()).collect()
-        } else {
-            (0..numel).map(|_| 0.1 * rng.next_f32()).collect()
-        };
-        state.tensors.insert(name, TensorData { shape, values });
-    })
-    .unwrap();
-    state
-}
 
 /// `n` points in a box of `extent` metres, every `dup`-th a copy of an earlier point, and
 /// `[n, c]` features.
@@ -232,7 +202,7 @@ proptest! {
         let (nr, ns) = (least + sizes.0, least + sizes.1);
         let (pr, fr) = cloud(nr, c, extent, dup, seed);
         let (ps, fs) = cloud(ns, c, extent, dup, seed + 1);
-        let state = random_state(&config, seed);
+        let state = random_state(&config, seed, 4.0);
         let blob = blob_of(&config, &state);
         let model = Model::open(blob.as_slice()).unwrap();
         let device = plain_device();
@@ -293,7 +263,7 @@ fn too_few_superpoints_for_the_skeleton_is_a_typed_error() {
     let config = speal_core::Preset::SpealKittiSmall.config();
     let ns = config.skeleton.num_skeleton as usize;
     let c = config.coarse_channels();
-    let state = random_state(&config, 3);
+    let state = random_state(&config, 3, 4.0);
     let blob = blob_of(&config, &state);
     let model = Model::open(blob.as_slice()).unwrap();
     let (pr, fr) = cloud(ns + 4, c, 20.0, 0, 1);
@@ -322,7 +292,7 @@ fn too_few_superpoints_for_the_skeleton_is_a_typed_error() {
 fn non_finite_superpoint_is_a_typed_error() {
     let config = speal_core::Preset::SpealKittiSmall.config();
     let c = config.coarse_channels();
-    let state = random_state(&config, 4);
+    let state = random_state(&config, 4, 4.0);
     let blob = blob_of(&config, &state);
     let model = Model::open(blob.as_slice()).unwrap();
     let (mut pr, fr) = cloud(40, c, 20.0, 0, 1);

@@ -131,12 +131,5 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
 
 /// Bytes of all backbone regions, each padded to [`crate::workspace::REGION_ALIGN`].
 pub const fn bytes(c: &ModelConfig, cap: &Capacity) -> usize {
-    let a = crate::workspace::REGION_ALIGN;
-    let mut total = 0;
-    let mut i = 0;
-    while let Some(reg) = region(c, cap, i) {
-        total += reg.bytes.div_ceil(a) * a;
-        i += 1;
-    }
-    total
+    crate::workspace::plan_bytes!(region, c, cap)
 }
