@@ -137,8 +137,6 @@ fn threedmatch_small_transformer_matches_golden() {
     check_golden("geotransformer_3dmatch_small");
 }
 
-/// A state dict for `config` with fan-in-scaled random weights and the true `div_term`.
-
 /// `n` points in a 20 m box and `[n, c]` non-negative features.
 fn random_cloud(n: usize, c: usize, seed: u64) -> (Vec<[f32; 3]>, Vec<f32>) {
     let mut rng = SplitMix64(seed);
