@@ -165,7 +165,14 @@ fn bench(c: &mut Criterion) {
             let feats = run(s, &model, arena, mode);
             (t.elapsed().as_secs_f64(), feats)
         };
-        let (fast, f_fast) = time(EmbeddingMode::Tabulated, &mut arena);
+        // The tabulated mode: the median of three runs (the first touches the arena).
+        let mut runs = [0.0f64; 3];
+        let mut f_fast = Vec::new();
+        for r in runs.iter_mut() {
+            (*r, f_fast) = time(EmbeddingMode::Tabulated, &mut arena);
+        }
+        runs.sort_by(f64::total_cmp);
+        let fast = runs[1];
         let (exact, f_exact) = time(EmbeddingMode::Exact, &mut arena);
         // Error of the tabulated mode on this input: |tabulated − exact| over the normalised
         // features, relative to max(1, |exact|).
@@ -190,7 +197,7 @@ fn bench(c: &mut Criterion) {
         let _ = out.src.feats.into_data();
         let t_ref = t0.elapsed().as_secs_f64();
         println!(
-            "{name}: tabulated {fast:.3} s (budget {budget} s: {}), exact {exact:.3} s \
+            "{name}: tabulated {fast:.3} s (median of 3; budget {budget} s: {}), exact {exact:.3} s \
              (tabulated − exact: {err:.1e} on the final features), \
              reference (burn) {t_ref:.3} s → core {:.1}× faster; workspace SEM {} B + transformer {} B",
             if fast <= budget { "within" } else { "OVER" },

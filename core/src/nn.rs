@@ -63,7 +63,7 @@ pub fn l2_normalise_rows(x: &mut [f32], c: usize) {
         return;
     }
     for row in x.chunks_exact_mut(c) {
-        let n = libm::sqrtf(dot(row, row));
+        let n = sqrt(dot(row, row));
         let n = if n > L2_EPS { n } else { L2_EPS };
         for v in row {
             *v /= n;
@@ -184,6 +184,20 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
         }
     }
     acc[0] + tail
+}
+
+/// IEEE square root, correctly rounded in every build: the compiler's intrinsic on std hosts
+/// (it vectorises; libm's x86 version is an opaque `sqrtss`), libm's otherwise.
+#[inline(always)]
+pub fn sqrt(x: f32) -> f32 {
+    #[cfg(feature = "std")]
+    {
+        x.sqrt()
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        libm::sqrtf(x)
+    }
 }
 
 /// `y += alpha · x`.

@@ -149,6 +149,20 @@ pub struct Region {
     pub bytes: usize,
 }
 
+/// The `i`-th entry of a stage plan's `(name, bytes)` list as a level-less [`Region`], or
+/// `None` past the end: the shape every stage's `plan::region` returns.
+pub const fn listed(list: &[(&'static str, usize)], i: usize) -> Option<Region> {
+    if i < list.len() {
+        Some(Region {
+            name: list[i].0,
+            level: None,
+            bytes: list[i].1,
+        })
+    } else {
+        None
+    }
+}
+
 const fn r(name: &'static str, level: usize, bytes: usize) -> Region {
     Region {
         name,

@@ -30,6 +30,20 @@ pub fn golden_config(case: &str) -> ModelConfig {
     }
 }
 
+/// The official weights of a golden case (`model.safetensors`) as an f32 blob of
+/// [`golden_config`].
+pub fn golden_blob(case: &str) -> speal_exporter::blob::AlignedBytes {
+    let g = golden::Golden::case(case);
+    let config = golden_config(case);
+    let sd = speal_exporter::import::read_safetensors(&g.dir.join("model.safetensors")).unwrap();
+    let bytes =
+        speal_exporter::blob::blob_from_fn(&config, speal_core::tensor::DType::F32, |name, _| {
+            sd.get(name).unwrap().values.clone()
+        })
+        .unwrap();
+    speal_exporter::blob::AlignedBytes::copy_from(&bytes)
+}
+
 /// Random valid configurations with small widths (blobs of a few hundred kB at most).
 pub fn arb_config() -> impl Strategy<Value = ModelConfig> {
     (

@@ -7,15 +7,14 @@ use speal_core::error::CloudId;
 use speal_core::input::Point;
 use speal_core::transformer::embedding::{
     Embedder, EmbedderBuffers, ExactBuffers, GeometryBuffers, TokenGeometry, scalar_stride,
-    table_elems,
+    table_elems, widen_div_term,
 };
 use speal_core::transformer::{self, CloudInput, EmbeddingMode, Observed, plan};
 use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Error, Model};
-use speal_exporter::blob::{AlignedBytes, blob_from_fn};
-use speal_exporter::import::read_safetensors;
+use speal_exporter::blob::AlignedBytes;
 use speal_host_tests::golden::{Golden, Npz};
-use speal_host_tests::golden_config;
+use speal_host_tests::{golden_blob, golden_config};
 
 const CASES: [&str; 2] = ["geotransformer_kitti_small", "geotransformer_3dmatch_small"];
 
@@ -41,11 +40,7 @@ struct Case {
 fn load(case: &str) -> Case {
     let g = Golden::case(case);
     let config = golden_config(case);
-    let sd = read_safetensors(&g.dir.join("model.safetensors")).unwrap();
-    let bytes = blob_from_fn(&config, speal_core::tensor::DType::F32, |name, _| {
-        sd.get(name).unwrap().values.clone()
-    })
-    .unwrap();
+    let blob = golden_blob(case);
     let inputs = g.npz("inputs");
     let last = config.num_stages() - 1;
     let pts = inputs.get(&format!("points_{last}")).f32();
@@ -56,7 +51,7 @@ fn load(case: &str) -> Case {
     let feats = g.npz("backbone").get("feats_c").f32().to_vec();
     Case {
         config,
-        blob: AlignedBytes::copy_from(&bytes),
+        blob,
         points: [all[..n_ref].to_vec(), all[n_ref..].to_vec()],
         feats: [feats[..n_ref * c].to_vec(), feats[n_ref * c..].to_vec()],
         golden: g.npz("transformer"),
@@ -164,20 +159,23 @@ fn embedding_rows_match_official() {
                 let k = config.transformer.angle_k as usize;
                 let (mut sq, mut knn, mut rho) = (vec![0f32; l], vec![0u32; l * k], vec![0f32; l]);
                 let (mut si, mut sk) = (vec![0u32; k + 1], vec![0f32; k + 1]);
+                let mut div = vec![0f32; d / 2];
+                let div = widen_div_term(&model.weights().transformer, d, &mut div).unwrap();
                 let geo = TokenGeometry::build(
                     &config,
                     tokens,
                     l,
+                    div,
                     GeometryBuffers {
                         sq: &mut sq,
                         angle_knn: &mut knn,
                         skel_knn: &mut [],
                         rho: &mut rho,
+                        rho_pe: &mut [],
                     },
                     (&mut si, &mut sk),
                 )
                 .unwrap();
-                let mut div = vec![0f32; d / 2];
                 let mut tables = vec![0f32; table_elems(&config)];
                 let mut scalars = vec![0f32; l * scalar_stride(&config)];
                 let (mut pe, mut proj, mut acc) = (
@@ -192,7 +190,7 @@ fn embedding_rows_match_official() {
                     &model.weights().transformer,
                     [&geo, &geo],
                     EmbedderBuffers {
-                        div_term: &mut div,
+                        div_term: div,
                         tables: &mut tables,
                         scalars: &mut scalars,
                         exact: ExactBuffers {

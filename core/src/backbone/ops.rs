@@ -210,7 +210,7 @@ pub fn kpconv(
                     if d2 > sigma2 {
                         continue;
                     }
-                    let w = 1.0 - libm::sqrtf(d2) / a.sigma;
+                    let w = 1.0 - crate::nn::sqrt(d2) / a.sigma;
                     if w > 0.0 {
                         let dst = &mut acc[kk * cin..(kk + 1) * cin];
                         for (o, &v) in dst.iter_mut().zip(f) {

@@ -36,15 +36,7 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
             },
         ),
     ];
-    if i < list.len() {
-        Some(Region {
-            name: list[i].0,
-            level: None,
-            bytes: list[i].1,
-        })
-    } else {
-        None
-    }
+    crate::workspace::listed(&list, i)
 }
 
 /// Bytes of all SEM regions, each padded to [`crate::workspace::REGION_ALIGN`].

@@ -1,10 +1,14 @@
 //! Streaming attention layers (facts §4.3–4.4, spec §3.3–3.4, §3.6).
 //!
-//! Self-attention runs one query row at a time: the row's embeddings `r^p_i·`, `r^s_i·` come
-//! from the [`Embedder`], and the per-layer projections `proj_p`, `proj_s` are folded into the
-//! query (`q_h · (W_h e + b_h) = (W_hᵀ q_h) · e + q_h · b_h`; the last term is the same for every
-//! key and cancels in the softmax, so it is dropped). Cross-attention runs in blocks of
-//! [`CROSS_BLOCK`] query rows. Nothing of size L × L × d, or L × L, is ever held.
+//! Self-attention runs in blocks of [`CROSS_BLOCK`] query rows: the key scores `q_h·k_hj` and
+//! the outputs `Σ_j a_hij v_hj` are matrix products per block, the structure-embedding terms
+//! come one query row at a time from the [`Embedder`] (GSE) and, in the tabulated mode, from
+//! [`crate::transformer::skeletal`] (skeleton terms, matrix products per block). The
+//! per-layer projections `proj_p`, `proj_s` are folded into the query
+//! (`q_h · (W_h e + b_h) = (W_hᵀ q_h) · e + q_h · b_h`; the last term is the same for every key
+//! and cancels in the softmax, so it is dropped). Cross-attention runs in blocks of
+//! [`CROSS_BLOCK`] query rows. Nothing of size L × L × d, or L × L, is ever held: a block's
+//! scores are `CROSS_BLOCK × H × L`.
 
 use crate::error::{Error, Result};
 use crate::linalg::dense::linear;
@@ -14,7 +18,8 @@ use crate::nn::{axpy, layer_norm, relu, softmax_fast};
 use crate::tensor::TensorView;
 use crate::transformer::embedding::{Embedder, TokenGeometry};
 use crate::transformer::params::AttentionLayer;
-use crate::transformer::tables::RowScores;
+use crate::transformer::skeletal::{add_angle_scores, angle_histogram, rotate};
+use crate::transformer::tables::{RowScores, Table};
 
 /// Query rows of one cross-attention block.
 pub const CROSS_BLOCK: usize = 64;
@@ -36,14 +41,25 @@ pub struct AttentionBuffers<'w> {
     pub hidden: &'w mut [f32],
     /// One row of `r^p`, `L × d` (cross layers: their output block).
     pub row_embedding: &'w mut [f32],
-    /// One row of `r^s`, `L × d` (skeleton models).
+    /// One row of `r^s`, `L × d` (exact mode, skeleton models).
     pub row_skeleton: &'w mut [f32],
-    /// Scores of one query row (`L × H`) or one cross block (`CROSS_BLOCK × L`).
+    /// Key-major embedding scores of one query row (`L × H`), then the head-major scores and
+    /// probabilities of a block of rows (`CROSS_BLOCK × H × L`); a cross block
+    /// (`CROSS_BLOCK × L`).
     pub scores: &'w mut [f32],
-    /// Folded queries of one row: `W_pᵀ q_h`, `W_sᵀ q_h`, block query (`3 × H × d`).
+    /// Folded queries of one row: `W_pᵀ q_h`, `W_sᵀ q_h` (`2 × H × d`).
     pub fold: &'w mut [f32],
-    /// `proj_p` and `proj_s` weights widened from f16 (`2 d²`).
+    /// `proj_p`, `proj_s` and the skeleton distance projection widened from f16, the
+    /// composite `W_s·A`, the projection's bias (`4 d² + d`).
     pub layer_weights: &'w mut [f32],
+    /// Folded skeleton queries of a block of rows (`CROSS_BLOCK × H × d`, tabulated skeleton
+    /// models).
+    pub skel_fold: &'w mut [f32],
+    /// Folded distance queries of a block of rows (`CROSS_BLOCK × H × d`, likewise).
+    pub skel_z: &'w mut [f32],
+    /// Scalar angle tables of a block of rows (`CROSS_BLOCK × ANGLE_TABLE_ENTRIES × H`,
+    /// likewise).
+    pub skel_tables: &'w mut [f32],
     /// f16 widening block of the linear layers.
     pub widen: &'w mut [f32],
 }
@@ -175,21 +191,44 @@ pub fn self_layer(
     proj(&layer.proj_k, xs, b.k, b.widen)?;
     proj(&layer.proj_v, xs, b.v, b.widen)?;
     let proj_p = layer.proj_p.as_ref().ok_or(Error::Internal)?;
-    let (wp_buf, ws_buf) = b.layer_weights.split_at_mut(d * d);
+    let (wp_buf, rest) = b
+        .layer_weights
+        .split_at_mut_checked(d * d)
+        .ok_or(Error::Internal)?;
+    let (ws_buf, rest) = rest.split_at_mut_checked(d * d).ok_or(Error::Internal)?;
     let wp = f32_weight(proj_p, wp_buf)?;
     let ws = match (&layer.proj_s, e_prime.is_some()) {
         (Some(p), true) => Some(f32_weight(p, ws_buf)?),
         (None, false) => None,
         _ => return Err(Error::Internal),
     };
-    let scale = 1.0 / libm::sqrtf(dh as f32);
-    let g = b.row_embedding.get_mut(..l * d).ok_or(Error::Internal)?;
-    let s = b.row_skeleton.get_mut(..l * d);
-    let s = if ws.is_some() {
-        Some(s.ok_or(Error::Internal)?)
-    } else {
-        None
+    // The tabulated mode's skeleton terms (module `skeletal`): `A` and `b` of the skeleton
+    // distance projection, and the composite `W_s·A` for the folded distance query.
+    let separable = match (ws, emb.skeleton_angle_table()) {
+        (Some(ws), Some(table)) => {
+            let pd = emb.skeleton_distance_projection().ok_or(Error::Internal)?;
+            let (a_buf, rest) = rest.split_at_mut_checked(d * d).ok_or(Error::Internal)?;
+            let (c_buf, bias_buf) = rest.split_at_mut_checked(d * d).ok_or(Error::Internal)?;
+            let a = f32_weight(&pd, a_buf)?;
+            let bias = weight_f32(&pd.bias, bias_buf)?;
+            let am = MatRef::row_major(a, d, d).ok_or(Error::Internal)?;
+            let wm = MatRef::row_major(ws, d, d).ok_or(Error::Internal)?;
+            let mut cm = MatMut::row_major(c_buf, d, d).ok_or(Error::Internal)?;
+            if !gemm(1.0, wm, am, 0.0, &mut cm) {
+                return Err(Error::Internal);
+            }
+            let pe = geo.rho_pe.get(..l * d).ok_or(Error::Internal)?;
+            Some(Separable {
+                table,
+                a,
+                bias: bias.get(..d).ok_or(Error::Internal)?,
+                composite: &c_buf[..d * d],
+                pe,
+            })
+        }
+        _ => None,
     };
+    let scale = 1.0 / libm::sqrtf(dh as f32);
     let rows = SelfRows {
         dims,
         l,
@@ -199,18 +238,61 @@ pub fn self_layer(
         v: &b.v[..l * d],
         wp,
         ws,
+        separable,
     };
-    let scores = b
-        .scores
-        .get_mut(..(2 + CROSS_BLOCK) * l * heads)
-        .ok_or(Error::Internal)?;
-    let attn = b.attn.get_mut(..l * d).ok_or(Error::Internal)?;
-    let e_prime = match e_prime {
-        Some(e) => Some(e.get_mut(..l * d).ok_or(Error::Internal)?),
-        None => None,
+    let s = if ws.is_some() && rows.separable.is_none() {
+        Some(b.row_skeleton.get_mut(..l * d).ok_or(Error::Internal)?)
+    } else {
+        None
     };
-    self_rows(&rows, geo, emb, g, s, scores, b.fold, attn, e_prime)?;
+    let n_a = rows.separable.as_ref().map_or(0, |s| s.table.entries());
+    let mut rb = RowBuffers {
+        g: b.row_embedding.get_mut(..l * d).ok_or(Error::Internal)?,
+        s,
+        scores: b
+            .scores
+            .get_mut(..(1 + CROSS_BLOCK) * l * heads)
+            .ok_or(Error::Internal)?,
+        fold: b.fold.get_mut(..2 * heads * d).ok_or(Error::Internal)?,
+        attn: b.attn.get_mut(..l * d).ok_or(Error::Internal)?,
+        e_prime: match e_prime {
+            Some(e) => Some(e.get_mut(..l * d).ok_or(Error::Internal)?),
+            None => None,
+        },
+        skel_fold: b
+            .skel_fold
+            .get_mut(..on(n_a, CROSS_BLOCK * heads * d))
+            .ok_or(Error::Internal)?,
+        skel_z: b
+            .skel_z
+            .get_mut(..on(n_a, CROSS_BLOCK * heads * d))
+            .ok_or(Error::Internal)?,
+        skel_tables: b
+            .skel_tables
+            .get_mut(..CROSS_BLOCK * n_a * heads)
+            .ok_or(Error::Internal)?,
+    };
+    self_rows(&rows, geo, emb, &mut rb)?;
     output_block(layer, dims, l, &b.attn[..l * d], x, b.z, b.hidden, b.widen)
+}
+
+/// `n` when `gate > 0`, else 0.
+const fn on(gate: usize, n: usize) -> usize {
+    if gate > 0 { n } else { 0 }
+}
+
+/// The skeleton terms of the tabulated mode (module `skeletal`).
+struct Separable<'a> {
+    /// The skeleton angle table `T^s_a`.
+    table: Table<'a>,
+    /// `A`, the skeleton distance projection (`d × d`, out × in).
+    a: &'a [f32],
+    /// Its bias `b`.
+    bias: &'a [f32],
+    /// `W_s·A` (`d × d`).
+    composite: &'a [f32],
+    /// `PE(ρ_j / σ^s_d)` rows of the cloud (`L × d`).
+    pe: &'a [f32],
 }
 
 /// Per-layer inputs of the self-attention row loop.
@@ -223,113 +305,219 @@ struct SelfRows<'a> {
     v: &'a [f32],
     wp: &'a [f32],
     ws: Option<&'a [f32]>,
+    separable: Option<Separable<'a>>,
+}
+
+/// Scratch and outputs of the self-attention row loop.
+struct RowBuffers<'b> {
+    /// One GSE row (`L × d` in the exact mode).
+    g: &'b mut [f32],
+    /// `r^s` rows of one query (exact mode, skeleton models).
+    s: Option<&'b mut [f32]>,
+    /// Key-major scores of one row, head-major probabilities, key scores of a block.
+    scores: &'b mut [f32],
+    /// Folded queries `W_p,hᵀ q_h`, `W_s,hᵀ q_h` of one row.
+    fold: &'b mut [f32],
+    /// Attention output.
+    attn: &'b mut [f32],
+    /// `E′` (skeleton models).
+    e_prime: Option<&'b mut [f32]>,
+    /// `W_s,hᵀ q_h` of a block of rows (separable skeleton terms).
+    skel_fold: &'b mut [f32],
+    /// Folded distance queries `z_h`, then `Σ_j a_hj PE(ρ_j)`, of a block of rows.
+    skel_z: &'b mut [f32],
+    /// Per-query scalar angle tables, then angle histograms, of a block of rows.
+    skel_tables: &'b mut [f32],
 }
 
 /// The query-row loop of [`self_layer`], compiled for the host's widest vector unit (the
 /// arithmetic is the same in every variant).
-#[allow(clippy::too_many_arguments)]
 fn self_rows(
     r: &SelfRows<'_>,
     geo: &TokenGeometry<'_>,
     emb: &mut Embedder<'_, '_>,
-    g: &mut [f32],
-    s: Option<&mut [f32]>,
-    scores: &mut [f32],
-    fold: &mut [f32],
-    attn: &mut [f32],
-    e_prime: Option<&mut [f32]>,
+    b: &mut RowBuffers<'_>,
 ) -> Result<()> {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: AVX-512F is present (checked just above).
             #[allow(unsafe_code)]
-            return unsafe {
-                wide::self_rows_avx512(r, geo, emb, g, s, scores, fold, attn, e_prime)
-            };
+            return unsafe { wide::self_rows_avx512(r, geo, emb, b) };
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: AVX2 is present (checked just above).
             #[allow(unsafe_code)]
-            return unsafe { wide::self_rows_avx2(r, geo, emb, g, s, scores, fold, attn, e_prime) };
+            return unsafe { wide::self_rows_avx2(r, geo, emb, b) };
         }
     }
-    self_rows_generic(r, geo, emb, g, s, scores, fold, attn, e_prime)
+    self_rows_generic(r, geo, emb, b)
+}
+
+/// `c[rows × cols] (+)= a·b` as a checked [`gemm`].
+fn gemm_into(a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: &mut MatMut<'_>) -> Result<()> {
+    gemm(1.0, a, b, beta, c)
+        .then_some(())
+        .ok_or(Error::Internal)
 }
 
 /// For every query row `i`: head-major scores `q_h·k_hj + (W_p,hᵀ q_h)·r^p_ij
 /// [+ (W_s,hᵀ q_h)·r^s_ij]`, scaled and softmaxed over `j`; then `o_i = Σ_j a_hij v_hj` and
-/// `E′_i = Σ_j a_hij r^s_ij` (per head's channels).
-#[allow(clippy::too_many_arguments)]
+/// `E′_i = Σ_j a_hij r^s_ij` (per head's channels). Rows run in blocks of [`CROSS_BLOCK`]:
+/// the key scores, and in the tabulated mode the skeleton terms, are matrix products per
+/// block.
 #[inline(always)]
 fn self_rows_generic(
     r: &SelfRows<'_>,
     geo: &TokenGeometry<'_>,
     emb: &mut Embedder<'_, '_>,
-    g: &mut [f32],
-    mut s: Option<&mut [f32]>,
-    scores: &mut [f32],
-    fold: &mut [f32],
-    attn: &mut [f32],
-    mut e_prime: Option<&mut [f32]>,
+    b: &mut RowBuffers<'_>,
 ) -> Result<()> {
     let Dims { d, heads } = r.dims;
     let dh = r.dims.dh();
     let l = r.l;
-    let (up, rest) = fold.split_at_mut(heads * d);
-    let us = &mut rest[..heads * d];
-    let (scores, rest) = scores.split_at_mut(l * heads);
-    let (heads_major, key_scores) = rest.split_at_mut(l * heads);
-    let key_scores = &mut key_scores[..CROSS_BLOCK * l * heads];
-    for i in 0..l {
-        let qi = &r.q[i * d..(i + 1) * d];
-        // q_h·k_hj for a block of query rows at a time (one matrix product per head).
-        let (b0, row) = (i - i % CROSS_BLOCK, i % CROSS_BLOCK);
-        if row == 0 {
-            let rows = CROSS_BLOCK.min(l - b0);
+    let hd = heads * d;
+    let (up, us) = b.fold.split_at_mut(hd);
+    let (scores, rest) = b.scores.split_at_mut(l * heads);
+    let key_scores = &mut rest[..CROSS_BLOCK * l * heads];
+    let sc = emb.scales();
+    let n_a = r.separable.as_ref().map_or(0, |s| s.table.entries());
+    let mut b0 = 0;
+    while b0 < l {
+        let rows = CROSS_BLOCK.min(l - b0);
+        // q_h·k_hj for the block (one matrix product per head).
+        for h in 0..heads {
+            let qh = MatRef::new(&r.q[b0 * d + h * dh..], rows, dh, d, 1).ok_or(Error::Internal)?;
+            let kh = MatRef::new(&r.k[h * dh..], l, dh, d, 1)
+                .ok_or(Error::Internal)?
+                .t();
+            let mut c = MatMut::new(&mut key_scores[h * l..], rows, l, heads * l, 1)
+                .ok_or(Error::Internal)?;
+            gemm_into(qh, kh, 0.0, &mut c)?;
+        }
+        if let (Some(sp), Some(ws)) = (&r.separable, r.ws) {
+            // Distance terms z_h·PE(ρ_j) and the queries' scalar angle tables, per block.
+            for row in 0..rows {
+                let i = b0 + row;
+                let qi = &r.q[i * d..(i + 1) * d];
+                fold_query(qi, ws, r.dims, &mut b.skel_fold[row * hd..(row + 1) * hd]);
+                let z = &mut b.skel_z[row * hd..(row + 1) * hd];
+                fold_query(qi, sp.composite, r.dims, z);
+                let pe_i = &sp.pe[i * d..(i + 1) * d];
+                for zh in z.chunks_exact_mut(d) {
+                    rotate(pe_i, zh);
+                }
+            }
+            let pe_t = MatRef::row_major(sp.pe, l, d).ok_or(Error::Internal)?.t();
+            let table = MatRef::row_major(sp.table.data(), n_a, d)
+                .ok_or(Error::Internal)?
+                .t();
+            // Rows (row, h) throughout: one product for all heads of the block.
+            let rh = rows * heads;
+            let z = MatRef::row_major(&b.skel_z[..rh * d], rh, d).ok_or(Error::Internal)?;
+            let mut c =
+                MatMut::row_major(&mut key_scores[..rh * l], rh, l).ok_or(Error::Internal)?;
+            gemm_into(z, pe_t, 1.0, &mut c)?;
             for h in 0..heads {
-                let qh =
-                    MatRef::new(&r.q[b0 * d + h * dh..], rows, dh, d, 1).ok_or(Error::Internal)?;
-                let kh = MatRef::new(&r.k[h * dh..], l, dh, d, 1)
+                let u =
+                    MatRef::new(&b.skel_fold[h * d..], rows, d, hd, 1).ok_or(Error::Internal)?;
+                let mut f = MatMut::new(&mut b.skel_tables[h..], rows, n_a, n_a * heads, heads)
+                    .ok_or(Error::Internal)?;
+                gemm_into(u, table, 0.0, &mut f)?;
+            }
+        }
+        for row in 0..rows {
+            let i = b0 + row;
+            let qi = &r.q[i * d..(i + 1) * d];
+            scores.fill(0.0);
+            fold_query(qi, r.wp, r.dims, up);
+            let exact_skeleton = r.ws.is_some() && r.separable.is_none();
+            if let (Some(ws), true) = (r.ws, exact_skeleton) {
+                fold_query(qi, ws, r.dims, us);
+            }
+            let mut rs = RowScores {
+                up,
+                us: if exact_skeleton { Some(&*us) } else { None },
+                heads,
+                scores: &mut *scores,
+            };
+            let s = if exact_skeleton {
+                b.s.as_deref_mut()
+            } else {
+                None
+            };
+            emb.scores(geo, i, b.g, s, &mut rs)?;
+            let tables = &mut b.skel_tables[row * n_a * heads..(row + 1) * n_a * heads];
+            if let Some(sp) = &r.separable {
+                add_angle_scores(&sp.table, tables, &sc, emb.row_scalars(l), heads, scores);
+            }
+            // The key-major embedding terms join the head-major key scores, scaled; softmax
+            // over the keys of each head, in place: the row's probabilities.
+            let probs = &mut key_scores[row * heads * l..(row + 1) * heads * l];
+            for (j, s) in scores.chunks_exact(heads).enumerate() {
+                for (h, &v) in s.iter().enumerate() {
+                    let x = &mut probs[h * l + j];
+                    *x = (*x + v) * r.scale;
+                }
+            }
+            for p in probs.chunks_exact_mut(l) {
+                softmax_fast(p);
+            }
+            let probs = &*probs;
+            if let Some(sp) = &r.separable {
+                angle_histogram(&sp.table, &sc, emb.row_scalars(l), probs, l, heads, tables);
+            } else if let (Some(ep), Some(s)) = (b.e_prime.as_deref_mut(), b.s.as_deref()) {
+                weighted_rows(probs, s, r.dims, l, &mut ep[i * d..(i + 1) * d]);
+            }
+        }
+        // o_i = Σ_j a_hij v_hj for the block, per head.
+        for h in 0..heads {
+            let p =
+                MatRef::new(&key_scores[h * l..], rows, l, heads * l, 1).ok_or(Error::Internal)?;
+            let vh = MatRef::new(&r.v[h * dh..], l, dh, d, 1).ok_or(Error::Internal)?;
+            let mut o = MatMut::new(&mut b.attn[b0 * d + h * dh..], rows, dh, d, 1)
+                .ok_or(Error::Internal)?;
+            gemm_into(p, vh, 0.0, &mut o)?;
+        }
+        if let (Some(sp), Some(ep)) = (&r.separable, b.e_prime.as_deref_mut()) {
+            // E′ of the block: the histograms times the angle table, then the distance part
+            // A_h·M(a_i)·Σ_j a_hij PE(ρ_j) + b.
+            let rh = rows * heads;
+            for h in 0..heads {
+                let hist = MatRef::new(&b.skel_tables[h..], rows, n_a, n_a * heads, heads)
+                    .ok_or(Error::Internal)?;
+                let th = MatRef::new(&sp.table.data()[h * dh..], n_a, dh, d, 1)
+                    .ok_or(Error::Internal)?;
+                let mut out = MatMut::new(&mut ep[b0 * d + h * dh..], rows, dh, d, 1)
+                    .ok_or(Error::Internal)?;
+                gemm_into(hist, th, 0.0, &mut out)?;
+            }
+            let pe = MatRef::row_major(sp.pe, l, d).ok_or(Error::Internal)?;
+            let p = MatRef::row_major(&key_scores[..rh * l], rh, l).ok_or(Error::Internal)?;
+            let mut y = MatMut::row_major(&mut b.skel_z[..rh * d], rh, d).ok_or(Error::Internal)?;
+            gemm_into(p, pe, 0.0, &mut y)?;
+            for row in 0..rows {
+                let pe_i = &sp.pe[(b0 + row) * d..(b0 + row + 1) * d];
+                for y in b.skel_z[row * hd..(row + 1) * hd].chunks_exact_mut(d) {
+                    rotate(pe_i, y);
+                }
+            }
+            for h in 0..heads {
+                let y = MatRef::new(&b.skel_z[h * d..], rows, d, hd, 1).ok_or(Error::Internal)?;
+                let ah = MatRef::new(&sp.a[h * dh * d..], dh, d, d, 1)
                     .ok_or(Error::Internal)?
                     .t();
-                let out = &mut key_scores[h * CROSS_BLOCK * l..][..rows * l];
-                let mut c = MatMut::row_major(out, rows, l).ok_or(Error::Internal)?;
-                if !gemm(1.0, qh, kh, 0.0, &mut c) {
-                    return Err(Error::Internal);
+                let mut out = MatMut::new(&mut ep[b0 * d + h * dh..], rows, dh, d, 1)
+                    .ok_or(Error::Internal)?;
+                gemm_into(y, ah, 1.0, &mut out)?;
+            }
+            for e in ep[b0 * d..(b0 + rows) * d].chunks_exact_mut(d) {
+                for (v, &bv) in e.iter_mut().zip(sp.bias) {
+                    *v += bv;
                 }
             }
         }
-        for (j, sc) in scores.chunks_exact_mut(heads).enumerate() {
-            for (h, v) in sc.iter_mut().enumerate() {
-                *v = key_scores[h * CROSS_BLOCK * l + row * l + j];
-            }
-        }
-        fold_query(qi, r.wp, r.dims, up);
-        if let Some(ws) = r.ws {
-            fold_query(qi, ws, r.dims, us);
-        }
-        let mut rs = RowScores {
-            up,
-            us: r.ws.map(|_| &*us),
-            heads,
-            scores: &mut *scores,
-        };
-        emb.scores(geo, i, g, s.as_deref_mut(), &mut rs)?;
-        // Key-major scores to head-major rows, scaled; softmax over the keys of each head.
-        for (j, sc) in scores.chunks_exact(heads).enumerate() {
-            for (h, &v) in sc.iter().enumerate() {
-                heads_major[h * l + j] = v * r.scale;
-            }
-        }
-        let scores = &mut *heads_major;
-        for h in 0..heads {
-            softmax_fast(&mut scores[h * l..(h + 1) * l]);
-        }
-        weighted_rows(scores, r.v, r.dims, l, &mut attn[i * d..(i + 1) * d]);
-        if let (Some(ep), Some(s)) = (e_prime.as_deref_mut(), s.as_deref()) {
-            weighted_rows(scores, s, r.dims, l, &mut ep[i * d..(i + 1) * d]);
-        }
+        b0 += rows;
     }
     Ok(())
 }
@@ -366,41 +554,57 @@ fn weighted_rows(a: &[f32], rows: &[f32], dims: Dims, l: usize, out: &mut [f32])
     }
 }
 
+/// [`softmax_fast`] of every `len`-long row of `x`, compiled for the host's widest vector unit.
+fn softmax_rows(x: &mut [f32], len: usize) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512F is present (checked just above).
+            #[allow(unsafe_code)]
+            return unsafe { wide::softmax_rows_avx512(x, len) };
+        }
+    }
+    softmax_rows_generic(x, len)
+}
+
+#[inline(always)]
+fn softmax_rows_generic(x: &mut [f32], len: usize) {
+    for row in x.chunks_exact_mut(len.max(1)) {
+        softmax_fast(row);
+    }
+}
+
 /// Wide-vector builds of the self-attention row loop for std x86-64 hosts.
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod wide {
-    use super::{Embedder, Result, SelfRows, TokenGeometry, self_rows_generic};
+    use super::{
+        Embedder, Result, RowBuffers, SelfRows, TokenGeometry, self_rows_generic,
+        softmax_rows_generic,
+    };
 
-    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn softmax_rows_avx512(x: &mut [f32], len: usize) {
+        softmax_rows_generic(x, len)
+    }
+
     #[target_feature(enable = "avx512f")]
     pub(super) fn self_rows_avx512(
         r: &SelfRows<'_>,
         geo: &TokenGeometry<'_>,
         emb: &mut Embedder<'_, '_>,
-        g: &mut [f32],
-        s: Option<&mut [f32]>,
-        scores: &mut [f32],
-        fold: &mut [f32],
-        attn: &mut [f32],
-        e_prime: Option<&mut [f32]>,
+        b: &mut RowBuffers<'_>,
     ) -> Result<()> {
-        self_rows_generic(r, geo, emb, g, s, scores, fold, attn, e_prime)
+        self_rows_generic(r, geo, emb, b)
     }
 
-    #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx2")]
     pub(super) fn self_rows_avx2(
         r: &SelfRows<'_>,
         geo: &TokenGeometry<'_>,
         emb: &mut Embedder<'_, '_>,
-        g: &mut [f32],
-        s: Option<&mut [f32]>,
-        scores: &mut [f32],
-        fold: &mut [f32],
-        attn: &mut [f32],
-        e_prime: Option<&mut [f32]>,
+        b: &mut RowBuffers<'_>,
     ) -> Result<()> {
-        self_rows_generic(r, geo, emb, g, s, scores, fold, attn, e_prime)
+        self_rows_generic(r, geo, emb, b)
     }
 }
 
@@ -488,9 +692,7 @@ pub fn cross_layer(
             if !gemm(scale, qh, kh, 0.0, &mut sm) {
                 return Err(Error::Internal);
             }
-            for row in sc.chunks_exact_mut(lm) {
-                softmax_fast(row);
-            }
+            softmax_rows(sc, lm);
             let am = MatRef::row_major(sc, rows, lm).ok_or(Error::Internal)?;
             let vh = MatRef::new(&v[h * dh..], lm, dh, d, 1).ok_or(Error::Internal)?;
             let mut om =

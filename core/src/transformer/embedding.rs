@@ -8,18 +8,19 @@
 //! * [`EmbeddingMode::Exact`]: evaluate `PE` with `sin`/`cos` and project it with the layer's
 //!   weights, as the official code does (a matrix product per row).
 //! * [`EmbeddingMode::Tabulated`]: `proj(PE(x))` (bias included) is tabulated once per forward
-//!   pass on a uniform grid over the range the input needs, and rows are read by interpolation
-//!   ([`crate::transformer::tables`]): linear for distances ([`DISTANCE_TABLE_ENTRIES`]) and
-//!   angles ([`ANGLE_TABLE_ENTRIES`]), error ≤ `h²/8 · max|f''|`; cubic Hermite with exact
-//!   slopes for the skeleton distance difference ([`DIFFERENCE_TABLE_ENTRIES`]), whose range
-//!   (sums of `k_s` distances) is wide, error ≤ `h⁴/384 · max|f⁗|`. The reduction over angular
-//!   neighbours (max or mean) is applied to the interpolated projections, exactly where the
-//!   official code applies it; angles use a polynomial `atan2` (≤ 3e-7 rad).
+//!   pass on a uniform grid over the range the input needs, and rows are read by linear
+//!   interpolation ([`crate::transformer::tables`]) for distances ([`DISTANCE_TABLE_ENTRIES`])
+//!   and angles ([`ANGLE_TABLE_ENTRIES`]), error ≤ `h²/8 · max|f''|`. The reduction over
+//!   angular neighbours (max or mean) is applied to the interpolated projections, exactly where
+//!   the official code applies it; angles use a polynomial `atan2` (≤ 3e-7 rad). The skeleton
+//!   terms never form per-pair rows at all ([`crate::transformer::skeletal`]): the distance
+//!   difference is evaluated exactly through the separable form of `PE(ρ_i − ρ_j)`, the angles
+//!   through per-query scalar tables.
 //!
 //! Measured error of the tabulated mode: ≤ 2.8e-5 on the structure embedding of the golden cases;
-//! on the final features 1.6e-6 from the official outputs (the exact mode: 1.8e-6), and 5e-8
-//! (N_s = 0) / 1.1e-7 (N_s = 64) from the exact mode on the full KITTI layout of the benchmark
-//! (`benches/transformer.rs`). The property tests hold both modes to 1e-4 against the
+//! over every transformer output 1.13e-6 from the official outputs (the exact mode: 1.07e-6),
+//! and on the final features 4.5e-8 (N_s = 0) / 7.5e-8 (N_s = 64) from the exact mode on the
+//! full KITTI layout of the benchmark (`benches/transformer.rs`). The property tests hold both modes to 1e-4 against the
 //! reference on random layouts, clouds up to 150 m across and duplicated points.
 
 use crate::config::{ModelConfig, Reduction};
@@ -27,21 +28,20 @@ use crate::error::{Error, Result};
 use crate::input::Point;
 use crate::linalg::dense::linear;
 use crate::linalg::{MatMut, MatRef, gemm};
+use crate::model::layers::Linear;
 use crate::transformer::geometry::{
     angle, angle_factor, angle_fast, angle_neighbors, expanded_distance, positional_encoding,
     skeleton_neighbors, sq_norms, sub,
 };
 use crate::transformer::params::TransformerWeights;
-use crate::transformer::tables::{RowScores, Tables, build_hermite_table, build_table, fill_rows};
+use crate::transformer::tables::{
+    RowScores, Table, Tables, add_skeleton_angle_rows, build_table, fill_rows,
+};
 
-/// Entries of each distance table (GSE distances and skeleton distance differences).
+/// Entries of the GSE distance table.
 pub const DISTANCE_TABLE_ENTRIES: usize = 1024;
-/// Entries of the skeleton distance-difference table (cubic Hermite: values and slopes).
-pub const DIFFERENCE_TABLE_ENTRIES: usize = 1024;
 /// Entries of each angle table (angles span `[0, 180° / σ_a]`).
 pub const ANGLE_TABLE_ENTRIES: usize = 512;
-/// Tables of a skeleton model: GSE distance and angle, skeleton distance and angle.
-pub const TABLES_WITH_SKELETON: usize = 4;
 
 /// How the engine evaluates structure embeddings (spec §3.6).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -70,6 +70,9 @@ pub struct TokenGeometry<'w> {
     pub skel_knn: &'w [u32],
     /// `ρ_j = Σ_{s∈K_j} ‖s − y_j‖` per token (spec §3.2).
     pub rho: &'w [f32],
+    /// `PE(ρ_j / σ^s_d)` per token, `L × d` (skeleton models; empty otherwise): the factors of
+    /// the separable skeleton distance term ([`crate::transformer::skeletal`]).
+    pub rho_pe: &'w [f32],
 }
 
 /// Buffers of [`TokenGeometry::build`].
@@ -83,16 +86,19 @@ pub struct GeometryBuffers<'w> {
     pub skel_knn: &'w mut [u32],
     /// `L`.
     pub rho: &'w mut [f32],
+    /// `L × d` (skeleton models).
+    pub rho_pe: &'w mut [f32],
 }
 
 impl<'w> TokenGeometry<'w> {
     /// Computes the neighbour structure of `tokens` (the first `superpoints` are superpoints,
-    /// the rest skeleton points). `select` is scratch of `max(angle_k + 1, k_s)` indices and
-    /// keys.
+    /// the rest skeleton points). `div_term` is the embedding's frequency vector (`d / 2`).
+    /// `select` is scratch of `max(angle_k + 1, k_s)` indices and keys.
     pub fn build(
         config: &ModelConfig,
         tokens: &'w [Point],
         superpoints: usize,
+        div_term: &[f32],
         b: GeometryBuffers<'w>,
         select: (&mut [u32], &mut [f32]),
     ) -> Result<Self> {
@@ -124,6 +130,13 @@ impl<'w> TokenGeometry<'w> {
         } else {
             rho.fill(0.0);
         }
+        let d = 2 * div_term.len();
+        let rho_pe = b.rho_pe.get_mut(..if ks > 0 { l * d } else { 0 });
+        let rho_pe = rho_pe.ok_or(Error::Internal)?;
+        let sigma = config.skeleton.sigma_d;
+        for (row, &r) in rho_pe.chunks_exact_mut(d.max(1)).zip(rho.iter()) {
+            positional_encoding(r / sigma, div_term, row);
+        }
         Ok(TokenGeometry {
             tokens,
             superpoints,
@@ -131,6 +144,7 @@ impl<'w> TokenGeometry<'w> {
             angle_knn: knn,
             skel_knn: skel,
             rho,
+            rho_pe,
         })
     }
 
@@ -157,17 +171,6 @@ impl<'w> TokenGeometry<'w> {
         }
         let d = sub(&hi, &lo);
         libm::sqrtf(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-    }
-
-    /// `max ρ − min ρ`.
-    fn rho_span(&self) -> f32 {
-        let (lo, hi) = self
-            .rho
-            .iter()
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &r| {
-                (a.min(r), b.max(r))
-            });
-        if hi >= lo { hi - lo } else { 0.0 }
     }
 }
 
@@ -214,15 +217,7 @@ impl Scales {
 /// `Δρ_ij = (ρ_i − ρ_j) / σ^s_d` and `θ^s_ijx` (angle at `y_j` between its x-th skeleton
 /// neighbour and `y_i`, in units of σ^s_a).
 #[inline(always)]
-fn row_scalars<const FAST: bool>(
-    geo: &TokenGeometry<'_>,
-    sc: &Scales,
-    i: usize,
-    out: &mut [f32],
-) -> Result<()> {
-    let angle = |r: &Point, a: &Point| {
-        if FAST { angle_fast(r, a) } else { angle(r, a) }
-    };
+fn row_scalars(geo: &TokenGeometry<'_>, sc: &Scales, i: usize, out: &mut [f32]) -> Result<()> {
     let l = geo.len();
     let st = sc.stride();
     let out = out.get_mut(..l * st).ok_or(Error::Internal)?;
@@ -254,6 +249,83 @@ fn row_scalars<const FAST: bool>(
     Ok(())
 }
 
+/// Keys per block of [`row_scalars_lanes`].
+const LANES: usize = 16;
+
+/// [`row_scalars`] of the tabulated mode, sixteen keys at a time: the keys' coordinates are
+/// gathered into lane arrays so the distance and angle arithmetic runs on whole vector
+/// registers; the angles use [`angle_fast`] (branch-free, so it vectorises).
+#[inline(always)]
+fn row_scalars_lanes(
+    geo: &TokenGeometry<'_>,
+    sc: &Scales,
+    i: usize,
+    out: &mut [f32],
+) -> Result<()> {
+    let l = geo.len();
+    let st = sc.stride();
+    let out = out.get_mut(..l * st).ok_or(Error::Internal)?;
+    let yi = *geo.tokens.get(i).ok_or(Error::Internal)?;
+    let sqi = geo.sq[i];
+    let knn = &geo.angle_knn[i * sc.k..(i + 1) * sc.k];
+    let skeleton = &geo.tokens[geo.superpoints..];
+    let store = |out: &mut [f32], j0: usize, n: usize, col: usize, v: &[f32; LANES]| {
+        for (t, &x) in v.iter().enumerate().take(n) {
+            out[(j0 + t) * st + col] = x;
+        }
+    };
+    let mut j0 = 0;
+    while j0 < l {
+        let n = LANES.min(l - j0);
+        let mut p = [[0.0f32; LANES]; 3];
+        let mut sqj = [0.0f32; LANES];
+        for t in 0..n {
+            let y = &geo.tokens[j0 + t];
+            for (c, pc) in p.iter_mut().enumerate() {
+                pc[t] = y[c];
+            }
+            sqj[t] = geo.sq[j0 + t];
+        }
+        let at = |t: usize| [p[0][t], p[1][t], p[2][t]];
+        let mut v = [0.0f32; LANES];
+        for (t, v) in v.iter_mut().enumerate() {
+            *v = expanded_distance(&yi, &at(t), sqi, sqj[t]) / sc.sigma_d;
+        }
+        store(out, j0, n, 0, &v);
+        for (m, &nb) in knn.iter().enumerate() {
+            let r = sub(&geo.tokens[nb as usize], &yi);
+            for (t, v) in v.iter_mut().enumerate() {
+                *v = angle_fast(&r, &sub(&at(t), &yi)) * sc.factor_a;
+            }
+            store(out, j0, n, 1 + m, &v);
+        }
+        if sc.ks > 0 {
+            let base = 1 + sc.k;
+            for (t, v) in v.iter_mut().enumerate().take(n) {
+                *v = (geo.rho[i] - geo.rho[j0 + t]) / sc.sigma_sd;
+            }
+            store(out, j0, n, base, &v);
+            for x in 0..sc.ks {
+                let mut s = [[0.0f32; LANES]; 3];
+                for t in 0..n {
+                    let q = &skeleton[geo.skel_knn[(j0 + t) * sc.ks + x] as usize];
+                    for (c, sc) in s.iter_mut().enumerate() {
+                        sc[t] = q[c];
+                    }
+                }
+                for (t, v) in v.iter_mut().enumerate() {
+                    let y = at(t);
+                    let e = sub(&[s[0][t], s[1][t], s[2][t]], &y);
+                    *v = angle_fast(&e, &sub(&yi, &y)) * sc.factor_sa;
+                }
+                store(out, j0, n, base + 1 + x, &v);
+            }
+        }
+        j0 += n;
+    }
+    Ok(())
+}
+
 /// [`row_scalars`] for a mode: the exact mode uses libm's `atan2f` (the official angles), the
 /// tabulated mode the polynomial one, compiled for the host's widest vector unit.
 fn row_scalars_for(
@@ -264,7 +336,7 @@ fn row_scalars_for(
     out: &mut [f32],
 ) -> Result<()> {
     match mode {
-        EmbeddingMode::Exact => row_scalars::<false>(geo, sc, i, out),
+        EmbeddingMode::Exact => row_scalars(geo, sc, i, out),
         EmbeddingMode::Tabulated => {
             #[cfg(all(feature = "std", target_arch = "x86_64"))]
             {
@@ -279,7 +351,7 @@ fn row_scalars_for(
                     return unsafe { wide::row_scalars_avx2(geo, sc, i, out) };
                 }
             }
-            row_scalars::<true>(geo, sc, i, out)
+            row_scalars_lanes(geo, sc, i, out)
         }
     }
 }
@@ -287,7 +359,7 @@ fn row_scalars_for(
 /// Wide-vector builds of [`row_scalars`] for std x86-64 hosts (selected at run time).
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod wide {
-    use super::{Result, Scales, TokenGeometry, row_scalars};
+    use super::{Result, Scales, TokenGeometry, row_scalars_lanes};
 
     #[target_feature(enable = "avx512f")]
     pub(super) fn row_scalars_avx512(
@@ -296,7 +368,7 @@ mod wide {
         i: usize,
         out: &mut [f32],
     ) -> Result<()> {
-        row_scalars::<true>(geo, sc, i, out)
+        row_scalars_lanes(geo, sc, i, out)
     }
 
     #[target_feature(enable = "avx2")]
@@ -306,7 +378,7 @@ mod wide {
         i: usize,
         out: &mut [f32],
     ) -> Result<()> {
-        row_scalars::<true>(geo, sc, i, out)
+        row_scalars_lanes(geo, sc, i, out)
     }
 }
 
@@ -339,8 +411,8 @@ pub struct Embedder<'a, 'w> {
 /// Buffers of an [`Embedder`].
 #[derive(Debug)]
 pub struct EmbedderBuffers<'w> {
-    /// `d / 2` floats: `div_term` widened.
-    pub div_term: &'w mut [f32],
+    /// `div_term` widened (`d / 2`, see [`widen_div_term`]).
+    pub div_term: &'w [f32],
     /// Table storage, [`table_elems`] floats.
     pub tables: &'w mut [f32],
     /// Row scalars, `L × stride`.
@@ -357,10 +429,25 @@ pub const fn table_elems(config: &ModelConfig) -> usize {
     let d = config.transformer.hidden_dim as usize;
     let per = DISTANCE_TABLE_ENTRIES + ANGLE_TABLE_ENTRIES;
     if config.skeleton.num_skeleton > 0 {
-        (per + 2 * DIFFERENCE_TABLE_ENTRIES + ANGLE_TABLE_ENTRIES) * d
+        (per + ANGLE_TABLE_ENTRIES) * d
     } else {
         per * d
     }
+}
+
+/// Widens the embedding's `div_term` into `out` (`d / 2` floats) and returns it.
+pub fn widen_div_term<'o>(
+    weights: &TransformerWeights<'_>,
+    d: usize,
+    out: &'o mut [f32],
+) -> Result<&'o [f32]> {
+    let div = out.get_mut(..d / 2).ok_or(Error::Internal)?;
+    weights
+        .embedding
+        .div_term
+        .widen_into(div)
+        .ok_or(Error::Internal)?;
+    Ok(div)
 }
 
 /// Scalars per key of a row (`ρ`, the angles, and with a skeleton `Δρ` and its angles).
@@ -385,13 +472,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
     ) -> Result<Self> {
         let sc = Scales::new(config);
         let d = config.transformer.hidden_dim as usize;
-        let div = b.div_term.get_mut(..d / 2).ok_or(Error::Internal)?;
-        weights
-            .embedding
-            .div_term
-            .widen_into(div)
-            .ok_or(Error::Internal)?;
-        let div: &'w [f32] = div;
+        let div = b.div_term.get(..d / 2).ok_or(Error::Internal)?;
         let EmbedderBuffers {
             tables: tstore,
             scalars,
@@ -434,36 +515,19 @@ impl<'a, 'w> Embedder<'a, 'w> {
                 )?;
                 let skel = match &weights.skeleton_embedding {
                     Some(s) => {
-                        let (sd, rest) = rest
-                            .split_at_mut_checked(2 * DIFFERENCE_TABLE_ENTRIES * d)
-                            .ok_or(Error::Internal)?;
                         let sa = rest
                             .get_mut(..ANGLE_TABLE_ENTRIES * d)
                             .ok_or(Error::Internal)?;
-                        let span = geos[0].rho_span().max(geos[1].rho_span());
-                        let x = span / sc.sigma_sd * (1.0 + 1e-4) + 1e-6;
-                        Some((
-                            build_hermite_table(
-                                -x,
-                                x,
-                                DIFFERENCE_TABLE_ENTRIES,
-                                div,
-                                &s.proj_d,
-                                exact.pe,
-                                widen,
-                                sd,
-                            )?,
-                            build_table(
-                                0.0,
-                                pi * sc.factor_sa * (1.0 + 1e-6),
-                                ANGLE_TABLE_ENTRIES,
-                                div,
-                                &s.proj_a,
-                                exact.pe,
-                                widen,
-                                sa,
-                            )?,
-                        ))
+                        Some(build_table(
+                            0.0,
+                            pi * sc.factor_sa * (1.0 + 1e-6),
+                            ANGLE_TABLE_ENTRIES,
+                            div,
+                            &s.proj_a,
+                            exact.pe,
+                            widen,
+                            sa,
+                        )?)
                     }
                     None => None,
                 };
@@ -498,24 +562,32 @@ impl<'a, 'w> Embedder<'a, 'w> {
         let sc = self.sc;
         row_scalars_for(self.mode, geo, &sc, i, self.scalars)?;
         let g = g.get_mut(..l * d).ok_or(Error::Internal)?;
-        let scalars = &self.scalars[..l * st];
         match (self.mode, &self.tables) {
             (EmbeddingMode::Tabulated, Some(t)) => {
-                let s = match s {
-                    Some(s) if t.skel.is_some() => Some(s.get_mut(..l * d).ok_or(Error::Internal)?),
-                    _ => None,
-                };
-                fill_rows(t, &sc, scalars, d, g, s, None);
-                Ok(())
+                let t = *t;
+                fill_rows(&t, &sc, &self.scalars[..l * st], d, g, None);
+                match (s, t.skel) {
+                    (Some(s), Some(ta)) => {
+                        let s = s.get_mut(..l * d).ok_or(Error::Internal)?;
+                        // The distance part exactly, the angular part from the table.
+                        self.skeleton_distance_rows(l, s)?;
+                        add_skeleton_angle_rows(&ta, &sc, &self.scalars[..l * st], s);
+                        Ok(())
+                    }
+                    (None, _) => Ok(()),
+                    _ => Err(Error::Internal),
+                }
             }
             (EmbeddingMode::Exact, _) => self.exact_rows(l, g, s),
             _ => Err(Error::Internal),
         }
     }
 
-    /// The rows of query `i` as [`Embedder::rows`], and their score terms added to
-    /// `rs.scores`: `scores[j·H + h] += up_h · r^p_ij (+ us_h · r^s_ij)` (spec §3.3 with the
-    /// projections folded into the query). `s` receives `r^s_i·` (needed for `E′`).
+    /// The GSE score terms of query `i` added to `rs.scores`: `scores[j·H + h] += up_h ·
+    /// r^p_ij` (spec §3.3 with the projections folded into the query). In the exact mode
+    /// (`rs.us` and `s` given for skeleton models) also `+= us_h · r^s_ij`, and `s` receives
+    /// `r^s_i·` (needed for `E′`); the tabulated mode takes the skeleton terms from
+    /// [`crate::transformer::skeletal`] instead and wants neither.
     pub fn scores(
         &mut self,
         geo: &TokenGeometry<'_>,
@@ -535,16 +607,14 @@ impl<'a, 'w> Embedder<'a, 'w> {
             return Err(Error::Internal);
         }
         if let (EmbeddingMode::Tabulated, Some(t)) = (self.mode, &self.tables) {
+            if s.is_some() {
+                return Err(Error::Internal);
+            }
             let st = self.sc.stride();
             row_scalars_for(self.mode, geo, &self.sc, i, self.scalars)?;
             let g = g.get_mut(..l * d).ok_or(Error::Internal)?;
-            let s = match s {
-                Some(s) if t.skel.is_some() => Some(s.get_mut(..l * d).ok_or(Error::Internal)?),
-                Some(_) => return Err(Error::Internal),
-                None => None,
-            };
             let sc = self.sc;
-            fill_rows(t, &sc, &self.scalars[..l * st], d, g, s, Some(rs));
+            fill_rows(t, &sc, &self.scalars[..l * st], d, g, Some(rs));
             return Ok(());
         }
         let mut s = s;
@@ -562,6 +632,58 @@ impl<'a, 'w> Embedder<'a, 'w> {
             add(&s[..l * d], &us[..h * d], &mut rs.scores[..l * h])?;
         }
         Ok(())
+    }
+
+    /// The skeleton angle table of the tabulated mode (skeleton models), which
+    /// [`crate::transformer::skeletal`] reads; `None` in the exact mode.
+    pub(crate) fn skeleton_angle_table(&self) -> Option<Table<'w>> {
+        match self.mode {
+            EmbeddingMode::Tabulated => self.tables.and_then(|t| t.skel),
+            EmbeddingMode::Exact => None,
+        }
+    }
+
+    /// The skeleton distance projection `proj^s_d` (skeleton models).
+    pub(crate) fn skeleton_distance_projection(&self) -> Option<Linear<'a>> {
+        self.weights.skeleton_embedding.as_ref().map(|s| s.proj_d)
+    }
+
+    /// The scalar parameters.
+    pub(crate) fn scales(&self) -> Scales {
+        self.sc
+    }
+
+    /// The scalars of the query row last handed to [`Embedder::rows`] or
+    /// [`Embedder::scores`], `l × stride`.
+    pub(crate) fn row_scalars(&self, l: usize) -> &[f32] {
+        let n = (l * self.sc.stride()).min(self.scalars.len());
+        &self.scalars[..n]
+    }
+
+    /// `s ← proj^s_d(PE(Δρ_ij))` for every key, computed exactly.
+    fn skeleton_distance_rows(&mut self, l: usize, s: &mut [f32]) -> Result<()> {
+        let d = self.d;
+        let st = self.sc.stride();
+        let se = self
+            .weights
+            .skeleton_embedding
+            .as_ref()
+            .ok_or(Error::Internal)?;
+        let pe = self.exact.pe.get_mut(..l * d).ok_or(Error::Internal)?;
+        let col = 1 + self.sc.k;
+        for (row, x) in pe.chunks_exact_mut(d).zip(self.scalars.chunks_exact(st)) {
+            positional_encoding(x[col], self.div_term, row);
+        }
+        linear(
+            pe,
+            l,
+            d,
+            &se.proj_d.weight,
+            &se.proj_d.bias,
+            d,
+            s,
+            self.widen,
+        )
     }
 
     /// Exact rows: `PE` of every key's scalars, projected with the layer weights.

@@ -11,6 +11,7 @@ use crate::skeleton::Skeleton;
 use crate::transformer::attention::{AttentionBuffers, Dims, cross_layer, self_layer};
 use crate::transformer::embedding::{
     Embedder, EmbedderBuffers, EmbeddingMode, ExactBuffers, GeometryBuffers, TokenGeometry,
+    widen_div_term,
 };
 use crate::transformer::params::TransformerWeights;
 use crate::transformer::plan;
@@ -144,15 +145,19 @@ pub fn forward<'w>(
         scores: take_f32(carver)?,
         fold: take_f32(carver)?,
         layer_weights: take_f32(carver)?,
+        skel_fold: take_f32(carver)?,
+        skel_z: take_f32(carver)?,
+        skel_tables: take_f32(carver)?,
         widen: &mut [],
     };
     let sq = take_f32(carver)?;
     let angle_knn: &'w mut [u32] = bytemuck::cast_slice_mut(take_f32(carver)?);
     let skel_knn: &'w mut [u32] = bytemuck::cast_slice_mut(take_f32(carver)?);
     let rho = take_f32(carver)?;
+    let rho_pe = take_f32(carver)?;
     let sel_idx: &'w mut [u32] = bytemuck::cast_slice_mut(take_f32(carver)?);
     let sel_keys = take_f32(carver)?;
-    let div_term = take_f32(carver)?;
+    let div_term: &'w [f32] = widen_div_term(weights, d, take_f32(carver)?)?;
     let tables = take_f32(carver)?;
     let scalars = take_f32(carver)?;
     let exact = ExactBuffers {
@@ -221,15 +226,18 @@ pub fn forward<'w>(
     let (ak_r, ak_s) = angle_knn.split_at_mut(lcap * k);
     let (sk_r, sk_s) = skel_knn.split_at_mut(lcap * ks);
     let (rho_r, rho_s) = rho.split_at_mut(lcap);
+    let (pe_r, pe_s) = rho_pe.split_at_mut(rho_pe.len() / 2);
     let geo_ref = TokenGeometry::build(
         config,
         tok_views[0],
         clouds[0].points.len(),
+        div_term,
         GeometryBuffers {
             sq: sq_r,
             angle_knn: ak_r,
             skel_knn: sk_r,
             rho: rho_r,
+            rho_pe: pe_r,
         },
         (&mut *sel_idx, &mut *sel_keys),
     )?;
@@ -237,11 +245,13 @@ pub fn forward<'w>(
         config,
         tok_views[1],
         clouds[1].points.len(),
+        div_term,
         GeometryBuffers {
             sq: sq_s,
             angle_knn: ak_s,
             skel_knn: sk_s,
             rho: rho_s,
+            rho_pe: pe_s,
         },
         (sel_idx, sel_keys),
     )?;

@@ -5,6 +5,7 @@
 //! take the same discrete decisions (which neighbours) on the same inputs.
 
 use crate::input::Point;
+use crate::nn::sqrt;
 
 /// `‖p‖²` of every point, the row/column terms of the expanded distance formula.
 pub fn sq_norms(points: &[Point], out: &mut [f32]) {
@@ -22,16 +23,24 @@ pub fn sq_norms(points: &[Point], out: &mut [f32]) {
 /// product), because on the diagonal the result is pure cancellation noise — centimetres at
 /// KITTI scales — that enters the embedding directly. Checked against the stored official
 /// embedding rows.
-#[inline]
+#[inline(always)]
 pub fn expanded_distance(a: &Point, b: &Point, aa: f32, bb: f32) -> f32 {
+    sqrt(expanded_sq_distance(a, b, aa, bb))
+}
+
+/// The clamped expanded square `max((‖a‖² − 2a·b) + ‖b‖², 0)` of [`expanded_distance`]: what
+/// the official point-to-node partition ranks (facts §5.2). Its square root can merge two
+/// squares one ulp apart, so rankings use this.
+#[inline(always)]
+pub fn expanded_sq_distance(a: &Point, b: &Point, aa: f32, bb: f32) -> f32 {
     let dot = fma(a[2], b[2], fma(a[1], b[1], a[0] * b[0]));
     let sq = (aa - 2.0 * dot) + bb;
-    libm::sqrtf(if sq > 0.0 { sq } else { 0.0 })
+    if sq > 0.0 { sq } else { 0.0 }
 }
 
 /// `x·y + z` rounded once to f32 (the product is exact in f64; the sum rounds to f64 first,
 /// which differs from a true fused operation only in rare double-rounding cases).
-#[inline]
+#[inline(always)]
 fn fma(x: f32, y: f32, z: f32) -> f32 {
     (x as f64 * y as f64 + z as f64) as f32
 }
@@ -40,7 +49,7 @@ fn fma(x: f32, y: f32, z: f32) -> f32 {
 #[inline]
 pub fn distance(a: &Point, b: &Point) -> f32 {
     let d = sub(a, b);
-    libm::sqrtf(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
 }
 
 /// `a − b`.
@@ -100,14 +109,14 @@ pub fn atan2_nonneg(y: f32, x: f32) -> f32 {
 }
 
 /// `(‖r × a‖, r · a)`, the two arguments of [`angle`].
-#[inline]
+#[inline(always)]
 pub fn sin_cos_terms(r: &Point, a: &Point) -> (f32, f32) {
     let c = [
         r[1] * a[2] - r[2] * a[1],
         r[2] * a[0] - r[0] * a[2],
         r[0] * a[1] - r[1] * a[0],
     ];
-    let sin = libm::sqrtf(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]);
+    let sin = sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]);
     // A sum reduction starts from +0, so a dot product of (signed) zeros is +0, never −0:
     // atan2(0, −0) would be π instead of the angle 0 the official code gets for j = i.
     let cos = 0.0 + r[0] * a[0] + r[1] * a[1] + r[2] * a[2];

@@ -1,8 +1,8 @@
 //! Skeleton-Aware Geometric Transformer (facts §4, spec §3), streaming (spec §3.6).
 //!
 //! [`forward`] runs the blocks on both clouds' tokens `[superpoints; skeleton points]`:
-//! structure embeddings row by row ([`embedding`], interpolation [`tables`]), self and cross
-//! attention ([`attention`]),
+//! structure embeddings row by row ([`embedding`], interpolation [`tables`]; the tabulated
+//! skeleton terms as block products, [`skeletal`]), self and cross attention ([`attention`]),
 //! `out_proj` and L2 normalisation. With `num_skeleton = 0` it is GeoTransformer's transformer.
 
 pub mod attention;
@@ -11,6 +11,7 @@ pub mod forward;
 pub mod geometry;
 pub mod params;
 pub mod plan;
+pub mod skeletal;
 pub mod tables;
 
 pub use embedding::EmbeddingMode;

@@ -5,7 +5,7 @@
 use crate::backbone::plan::WIDEN_COLS;
 use crate::config::ModelConfig;
 use crate::transformer::attention::CROSS_BLOCK;
-use crate::transformer::embedding::{scalar_stride, table_elems};
+use crate::transformer::embedding::{ANGLE_TABLE_ENTRIES, scalar_stride, table_elems};
 use crate::transformer::tables::TABLE_CHUNK;
 use crate::workspace::{Capacity, Region};
 
@@ -34,7 +34,7 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
     let k = t.angle_k as usize;
     let skel = c.skeleton.num_skeleton > 0;
     let ks = if skel { c.skeleton.k_s as usize } else { 0 };
-    let list: [(&'static str, usize); 28] = [
+    let list: [(&'static str, usize); 32] = [
         ("transformer.tokens", 2 * l * 3 * F32),
         ("transformer.x", 2 * l * d * F32),
         ("transformer.pos_enc", on(skel, 2 * l * d * F32)),
@@ -48,14 +48,21 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
         ("transformer.row_skeleton", on(skel, l * d * F32)),
         (
             "transformer.scores",
-            max((2 + CROSS_BLOCK) * l * h, CROSS_BLOCK * l) * F32,
+            max((1 + CROSS_BLOCK) * l * h, CROSS_BLOCK * l) * F32,
         ),
-        ("transformer.fold", 3 * h * d * F32),
-        ("transformer.layer_weights", 2 * d * d * F32),
+        ("transformer.fold", 2 * h * d * F32),
+        ("transformer.layer_weights", (4 * d * d + d) * F32),
+        ("transformer.skel_fold", on(skel, CROSS_BLOCK * h * d * F32)),
+        ("transformer.skel_z", on(skel, CROSS_BLOCK * h * d * F32)),
+        (
+            "transformer.skel_tables",
+            on(skel, CROSS_BLOCK * ANGLE_TABLE_ENTRIES * h * F32),
+        ),
         ("transformer.geometry.sq", 2 * l * F32),
         ("transformer.geometry.angle_knn", 2 * l * k * 4),
         ("transformer.geometry.skel_knn", 2 * l * ks * 4),
         ("transformer.geometry.rho", 2 * l * F32),
+        ("transformer.geometry.rho_pe", on(skel, 2 * l * d * F32)),
         ("transformer.select.indices", max(k + 1, ks) * 4),
         ("transformer.select.keys", max(k + 1, ks) * F32),
         ("transformer.div_term", d / 2 * F32),
@@ -70,15 +77,7 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
         ),
         ("transformer.feats", 2 * l * t.output_dim as usize * F32),
     ];
-    if i < list.len() {
-        Some(Region {
-            name: list[i].0,
-            level: None,
-            bytes: list[i].1,
-        })
-    } else {
-        None
-    }
+    crate::workspace::listed(&list, i)
 }
 
 /// Bytes of all transformer regions, each padded to [`crate::workspace::REGION_ALIGN`].

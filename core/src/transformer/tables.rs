@@ -3,7 +3,7 @@
 //! and score terms. See [`super::embedding`] for the error analysis.
 
 use crate::error::{Error, Result};
-use crate::linalg::dense::{WeightLayout, linear, matmul_weight};
+use crate::linalg::dense::linear;
 use crate::model::layers::Linear;
 use crate::nn::dot;
 use crate::transformer::embedding::Scales;
@@ -27,13 +27,30 @@ impl<'w> Table<'w> {
     /// contiguous read) and the fraction.
     #[inline(always)]
     fn at(&self, x: f32) -> (&'w [f32], &'w [f32], f32) {
-        let last = (self.n - 1) as f32;
-        let t = ((x - self.x0) * self.inv_h).clamp(0.0, last);
-        let k = (t as usize).min(self.n - 2);
-        let f = t - k as f32;
+        let (k, f) = self.cell(x);
         let d = self.d;
         let (a, b) = self.data[k * d..(k + 2) * d].split_at(d);
         (a, b, f)
+    }
+
+    /// Grid cell of `x` (clamped to the grid): `k` with `k + 1 < n`, and the fraction `f`;
+    /// the interpolated value is `(1 − f)·T[k] + f·T[k+1]`.
+    #[inline(always)]
+    pub(crate) fn cell(&self, x: f32) -> (usize, f32) {
+        let last = (self.n - 1) as f32;
+        let t = ((x - self.x0) * self.inv_h).clamp(0.0, last);
+        let k = (t as usize).min(self.n - 2);
+        (k, t - k as f32)
+    }
+
+    /// Entries of the grid.
+    pub(crate) fn entries(&self) -> usize {
+        self.n
+    }
+
+    /// The tabulated rows, `entries × d`.
+    pub(crate) fn data(&self) -> &'w [f32] {
+        self.data
     }
 
     #[inline(always)]
@@ -109,140 +126,21 @@ pub(crate) fn build_table<'w>(
     })
 }
 
-/// `proj(PE(x))` on a uniform grid read by cubic Hermite interpolation with exact slopes
-/// (`slopes[t] = h · W PE'(x_t)`): error at most `h⁴/384 · max|f⁗|`. Used for the skeleton
-/// distance difference `Δρ`, whose range (sums of `k_s` distances) is too wide for a linear
-/// table of fixed size.
-#[derive(Debug, Clone, Copy)]
-pub struct HermiteTable<'w> {
-    x0: f32,
-    inv_h: f32,
-    n: usize,
-    d: usize,
-    values: &'w [f32],
-    slopes: &'w [f32],
-}
-
-/// One Hermite cell: the two values, the two scaled slopes and the four basis weights.
-pub(crate) type HermiteCell<'a> = ([&'a [f32]; 4], [f32; 4]);
-
-impl<'w> HermiteTable<'w> {
-    #[inline(always)]
-    pub(crate) fn at(&self, x: f32) -> HermiteCell<'w> {
-        let last = (self.n - 1) as f32;
-        let t = ((x - self.x0) * self.inv_h).clamp(0.0, last);
-        let k = (t as usize).min(self.n - 2);
-        let u = t - k as f32;
-        let (u2, u3) = (u * u, u * u * u);
-        let w = [
-            2.0 * u3 - 3.0 * u2 + 1.0,
-            u3 - 2.0 * u2 + u,
-            -2.0 * u3 + 3.0 * u2,
-            u3 - u2,
-        ];
-        let d = self.d;
-        let row = |a: &'w [f32], k: usize| &a[k * d..(k + 1) * d];
-        (
-            [
-                row(self.values, k),
-                row(self.slopes, k),
-                row(self.values, k + 1),
-                row(self.slopes, k + 1),
-            ],
-            w,
-        )
-    }
-
-    #[inline(always)]
-    fn add(&self, x: f32, out: &mut [f32]) {
-        let ([v0, m0, v1, m1], w) = self.at(x);
-        for (c, o) in out.iter_mut().enumerate() {
-            *o += ((w[0] * v0[c] + w[1] * m0[c]) + w[2] * v1[c]) + w[3] * m1[c];
-        }
-    }
-}
-
-/// Builds the [`HermiteTable`] of `proj` over `[x0, x1]` with `n` entries into `data`
-/// (`2 n × d`: values, then slopes).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn build_hermite_table<'w>(
-    x0: f32,
-    x1: f32,
-    n: usize,
-    div_term: &[f32],
-    proj: &Linear<'_>,
-    chunk: &mut [f32],
-    widen: &mut [f32],
-    data: &'w mut [f32],
-) -> Result<HermiteTable<'w>> {
-    let d = 2 * div_term.len();
-    let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
-    let h = (x1 - x0) / (n - 1) as f32;
-    let data = data.get_mut(..2 * n * d).ok_or(Error::Internal)?;
-    let (values, slopes) = data.split_at_mut(n * d);
-    let mut t0 = 0;
-    while t0 < n {
-        let t1 = (t0 + TABLE_CHUNK).min(n);
-        let rows = t1 - t0;
-        let pe = chunk.get_mut(..rows * d).ok_or(Error::Internal)?;
-        for (r, row) in pe.chunks_exact_mut(d).enumerate() {
-            positional_encoding(x0 + (t0 + r) as f32 * h, div_term, row);
-        }
-        let out = &mut values[t0 * d..t1 * d];
-        linear(pe, rows, d, &proj.weight, &proj.bias, d, out, widen)?;
-        // h · PE'(x): d/dx sin(ωx) = ω cos(ωx), d/dx cos(ωx) = −ω sin(ωx).
-        for (r, row) in pe.chunks_exact_mut(d).enumerate() {
-            let x = x0 + (t0 + r) as f32 * h;
-            for (pair, &w) in row.chunks_exact_mut(2).zip(div_term) {
-                let (sin, cos) = (libm::sinf(x * w), libm::cosf(x * w));
-                pair[0] = h * w * cos;
-                pair[1] = -h * w * sin;
-            }
-        }
-        let layout = WeightLayout::NxK { col0: 0, ld: d };
-        let out = &mut slopes[t0 * d..t1 * d];
-        matmul_weight(pe, rows, d, &proj.weight, layout, d, out, d, false, widen)?;
-        t0 = t1;
-    }
-    Ok(HermiteTable {
-        x0,
-        inv_h: 1.0 / h,
-        n,
-        d,
-        values,
-        slopes,
-    })
-}
-
-/// Sixteen lanes at `c` of a Hermite cell.
-#[inline(always)]
-fn hermite_lanes(cell: &HermiteCell<'_>, c: usize, out: &mut [f32; LANES]) {
-    let ([v0, m0, v1, m1], w) = cell;
-    let (v0, m0, v1, m1) = (
-        &v0[c..c + LANES],
-        &m0[c..c + LANES],
-        &v1[c..c + LANES],
-        &m1[c..c + LANES],
-    );
-    for l in 0..LANES {
-        out[l] = ((w[0] * v0[l] + w[1] * m0[l]) + w[2] * v1[l]) + w[3] * m1[l];
-    }
-}
-
-/// The four tables of the tabulated mode (the skeleton pair only for skeleton models).
+/// The tables of the tabulated mode: GSE distance and angle, and for skeleton models the
+/// skeleton angle table (the skeleton distance difference needs none: see
+/// [`crate::transformer::skeletal`]).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Tables<'w> {
     pub(crate) dist: Table<'w>,
     pub(crate) angle: Table<'w>,
-    pub(crate) skel: Option<(HermiteTable<'w>, Table<'w>)>,
+    pub(crate) skel: Option<Table<'w>>,
 }
 
-/// Tabulated rows of one query: `g[j] = T_d(ρ_j) + reduce_m T_a(θ_jm)` and, with a skeleton,
-/// `s[j] = T^s_d(Δρ_j) + mean_x T^s_a(θ^s_jx)` for every key `j`.
+/// Tabulated GSE rows of one query: `g[j] = T_d(ρ_j) + reduce_m T_a(θ_jm)` for every key `j`.
 ///
 /// With `rs`, every finished row is also dotted with the folded queries right away (while it
-/// is in L1): `scores[j·H + h] += up_h · g[j]` and `+= us_h · s[j]`; `g` is then only one row
-/// of scratch (its first `d` floats), as `r^p` is not needed afterwards.
+/// is in L1): `scores[j·H + h] += up_h · g[j]`; `g` is then only one row of scratch (its first
+/// `d` floats), as `r^p` is not needed afterwards.
 #[inline(always)]
 fn fill_rows_generic(
     t: &Tables<'_>,
@@ -250,13 +148,12 @@ fn fill_rows_generic(
     scalars: &[f32],
     d: usize,
     g: &mut [f32],
-    s: Option<&mut [f32]>,
     mut rs: Option<&mut RowScores<'_>>,
 ) {
     if let Some(rs) = rs.as_deref_mut()
         && fused_fits(sc, d, rs.heads)
     {
-        fused_rows(t, sc, scalars, d, s, rs);
+        fused_rows(t, sc, scalars, d, rs);
         return;
     }
     let st = sc.stride();
@@ -283,26 +180,28 @@ fn fill_rows_generic(
             rs.accumulate(j, rs.up, row);
         }
     }
-    if let (Some(s), Some((td, ta))) = (s, &t.skel) {
-        let inv_ks = 1.0 / sc.ks as f32;
-        let base = 1 + sc.k;
-        for (j, (row, x)) in s
-            .chunks_exact_mut(d)
-            .zip(scalars.chunks_exact(st))
-            .enumerate()
-        {
-            ta.set(x[base + 1], row);
-            for xx in 1..sc.ks {
-                ta.add(x[base + 1 + xx], row);
+}
+
+/// `s[j] += mean_x T^s_a(θ^s_jx)` for every key `j` (the angular part of `r^s`, spec §3.2).
+pub(crate) fn add_skeleton_angle_rows(t: &Table<'_>, sc: &Scales, scalars: &[f32], s: &mut [f32]) {
+    let st = sc.stride();
+    let d = t.d;
+    let inv_ks = 1.0 / sc.ks as f32;
+    let base = 2 + sc.k;
+    let mut acc = [0.0f32; 1024];
+    for (row, x) in s.chunks_exact_mut(d).zip(scalars.chunks_exact(st)) {
+        for c0 in (0..d).step_by(acc.len()) {
+            let c1 = (c0 + acc.len()).min(d);
+            let a = &mut acc[..c1 - c0];
+            a.fill(0.0);
+            for xx in 0..sc.ks {
+                let (lo, hi, f) = t.at(x[base + xx]);
+                for ((o, &lo), &hi) in a.iter_mut().zip(&lo[c0..c1]).zip(&hi[c0..c1]) {
+                    *o += lo + f * (hi - lo);
+                }
             }
-            for v in row.iter_mut() {
-                *v *= inv_ks;
-            }
-            td.add(x[base], row);
-            if let Some(rs) = rs.as_deref_mut()
-                && let Some(us) = rs.us
-            {
-                rs.accumulate(j, us, row);
+            for (o, &a) in row[c0..c1].iter_mut().zip(a.iter()) {
+                *o += a * inv_ks;
             }
         }
     }
@@ -328,18 +227,11 @@ fn lerp_lanes(cell: &(&[f32], &[f32], f32), c: usize, out: &mut [f32; LANES]) {
 
 /// The scoring path of [`fill_rows_generic`] with every per-key step fused over one register
 /// of channels: the interpolations, the reduction and the head dot products stay in
-/// registers, and only `r^s` (needed for `E′`) is stored. Same operations in the same order
+/// registers. Same operations in the same order
 /// as the unfused path, so the same results. Dispatches on the head count so the per-head
 /// accumulators are registers.
 #[inline(always)]
-fn fused_rows(
-    t: &Tables<'_>,
-    sc: &Scales,
-    scalars: &[f32],
-    d: usize,
-    s: Option<&mut [f32]>,
-    rs: &mut RowScores<'_>,
-) {
+fn fused_rows(t: &Tables<'_>, sc: &Scales, scalars: &[f32], d: usize, rs: &mut RowScores<'_>) {
     match (rs.heads, sc.mean_a) {
         (1, false) => fused_gse::<1, false>(t, sc, scalars, d, rs),
         (2, false) => fused_gse::<2, false>(t, sc, scalars, d, rs),
@@ -350,15 +242,6 @@ fn fused_rows(
         (4, true) => fused_gse::<4, true>(t, sc, scalars, d, rs),
         (8, true) => fused_gse::<8, true>(t, sc, scalars, d, rs),
         _ => fused_gse_any(t, sc, scalars, d, rs),
-    }
-    if let (Some(s), Some(_)) = (s, rs.us) {
-        match rs.heads {
-            1 => fused_skel::<1>(t, sc, scalars, d, s, rs),
-            2 => fused_skel::<2>(t, sc, scalars, d, s, rs),
-            4 => fused_skel::<4>(t, sc, scalars, d, s, rs),
-            8 => fused_skel::<8>(t, sc, scalars, d, s, rs),
-            _ => fused_skel_any(t, sc, scalars, d, s, rs),
-        }
     }
 }
 
@@ -466,83 +349,6 @@ fn fused_gse_any(t: &Tables<'_>, sc: &Scales, scalars: &[f32], d: usize, rs: &mu
     }
 }
 
-#[inline(always)]
-fn fused_skel<const H: usize>(
-    t: &Tables<'_>,
-    sc: &Scales,
-    scalars: &[f32],
-    d: usize,
-    s: &mut [f32],
-    rs: &mut RowScores<'_>,
-) {
-    let Some((td, ta)) = &t.skel else { return };
-    let Some(us) = rs.us else { return };
-    let us = &us[..H * d];
-    let st = sc.stride();
-    let inv_ks = 1.0 / sc.ks as f32;
-    let base = 1 + sc.k;
-    let empty: Cell<'_> = (&[], &[], 0.0);
-    let mut cells = [empty; FUSED_MAX];
-    for (j, (row, x)) in s
-        .chunks_exact_mut(d)
-        .zip(scalars.chunks_exact(st))
-        .enumerate()
-    {
-        let dist = td.at(x[base]);
-        for xx in 0..sc.ks {
-            cells[xx] = ta.at(x[base + 1 + xx]);
-        }
-        let mut acc = [[0.0f32; LANES]; H];
-        let mut e = [0.0f32; LANES];
-        let mut v = [0.0f32; LANES];
-        for c in (0..d).step_by(LANES) {
-            reduce_cells::<true>(&cells[..sc.ks], c, inv_ks, &mut e);
-            hermite_lanes(&dist, c, &mut v);
-            for l in 0..LANES {
-                e[l] += v[l];
-            }
-            row[c..c + LANES].copy_from_slice(&e);
-            for (h, a) in acc.iter_mut().enumerate() {
-                let u = &us[h * d + c..h * d + c + LANES];
-                for l in 0..LANES {
-                    a[l] += u[l] * e[l];
-                }
-            }
-        }
-        let out = &mut rs.scores[j * H..(j + 1) * H];
-        for (o, a) in out.iter_mut().zip(acc.iter_mut()) {
-            *o += reduce_lanes(a);
-        }
-    }
-}
-
-fn fused_skel_any(
-    t: &Tables<'_>,
-    sc: &Scales,
-    scalars: &[f32],
-    d: usize,
-    s: &mut [f32],
-    rs: &mut RowScores<'_>,
-) {
-    let heads = rs.heads;
-    let Some(us) = rs.us else { return };
-    let st = sc.stride();
-    for h in 0..heads {
-        let mut one = [0.0f32; 1];
-        for (j, row) in s.chunks_exact_mut(d).enumerate() {
-            one[0] = rs.scores[j * heads + h];
-            let mut sub = RowScores {
-                up: &[],
-                us: Some(&us[h * d..(h + 1) * d]),
-                heads: 1,
-                scores: &mut one,
-            };
-            fused_skel::<1>(t, sc, &scalars[j * st..(j + 1) * st], d, row, &mut sub);
-            rs.scores[j * heads + h] = one[0];
-        }
-    }
-}
-
 /// Folded queries of one query row and the scores (`L × H`) they add to (see
 /// [`Embedder::scores`]).
 #[derive(Debug)]
@@ -577,7 +383,6 @@ pub(crate) fn fill_rows(
     scalars: &[f32],
     d: usize,
     g: &mut [f32],
-    s: Option<&mut [f32]>,
     rs: Option<&mut RowScores<'_>>,
 ) {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
@@ -587,7 +392,7 @@ pub(crate) fn fill_rows(
             // precondition.
             #[allow(unsafe_code)]
             unsafe {
-                wide::fill_rows_avx512(t, sc, scalars, d, g, s, rs)
+                wide::fill_rows_avx512(t, sc, scalars, d, g, rs)
             };
             return;
         }
@@ -595,12 +400,12 @@ pub(crate) fn fill_rows(
             // SAFETY: AVX2 is present (checked just above); no other precondition.
             #[allow(unsafe_code)]
             unsafe {
-                wide::fill_rows_avx2(t, sc, scalars, d, g, s, rs)
+                wide::fill_rows_avx2(t, sc, scalars, d, g, rs)
             };
             return;
         }
     }
-    fill_rows_generic(t, sc, scalars, d, g, s, rs)
+    fill_rows_generic(t, sc, scalars, d, g, rs)
 }
 
 /// Wide-vector builds of the row kernel for std x86-64 hosts (selected at run time).
@@ -615,10 +420,9 @@ mod wide {
         scalars: &[f32],
         d: usize,
         g: &mut [f32],
-        s: Option<&mut [f32]>,
         rs: Option<&mut RowScores<'_>>,
     ) {
-        fill_rows_generic(t, sc, scalars, d, g, s, rs)
+        fill_rows_generic(t, sc, scalars, d, g, rs)
     }
 
     #[target_feature(enable = "avx2")]
@@ -628,9 +432,8 @@ mod wide {
         scalars: &[f32],
         d: usize,
         g: &mut [f32],
-        s: Option<&mut [f32]>,
         rs: Option<&mut RowScores<'_>>,
     ) {
-        fill_rows_generic(t, sc, scalars, d, g, s, rs)
+        fill_rows_generic(t, sc, scalars, d, g, rs)
     }
 }
