@@ -108,6 +108,53 @@ typedef struct SpealModelInfo {
   uint64_t parameter_count;
 } SpealModelInfo;
 
+// Caller memory for the per-item results of `speal_register`. Every pointer may be null (that
+// output is skipped); a non-null array must hold its `max_*` count of items.
+typedef struct SpealOutputs {
+  // Dense correspondences: reference points (`max_correspondences × 3` floats).
+  float *corr_ref_points;
+  // Dense correspondences: source points (`max_correspondences × 3` floats).
+  float *corr_src_points;
+  // Dense correspondence scores (`max_correspondences`).
+  float *corr_scores;
+  // Capacity of the three correspondence arrays.
+  uint32_t max_correspondences;
+  // Coarse correspondences: reference index (superpoint or skeleton point).
+  uint32_t *coarse_ref;
+  // Coarse correspondences: source index.
+  uint32_t *coarse_src;
+  // Coarse correspondence scores.
+  float *coarse_scores;
+  // Coarse correspondence kinds: 0 superpoint, 1 skeleton.
+  uint8_t *coarse_kinds;
+  // Capacity of the four coarse arrays.
+  uint32_t max_coarse;
+  // Skeleton points of the reference cloud (`max_skeleton × 3`).
+  float *ref_skeleton_points;
+  // Skeleton points of the source cloud (`max_skeleton × 3`).
+  float *src_skeleton_points;
+  // Skeleton radii of the reference cloud (`max_skeleton`).
+  float *ref_skeleton_radii;
+  // Skeleton radii of the source cloud (`max_skeleton`).
+  float *src_skeleton_radii;
+  // Capacity of the four skeleton arrays.
+  uint32_t max_skeleton;
+} SpealOutputs;
+
+// The fixed-size result of `speal_register`.
+typedef struct SpealResult {
+  // The transform mapping the source cloud into the reference frame, row-major 4 × 4.
+  float transform[16];
+  // Inlier count of the winning hypothesis.
+  uint32_t inliers;
+  // Dense correspondences found.
+  uint32_t num_correspondences;
+  // Coarse correspondences found.
+  uint32_t num_coarse;
+  // Skeleton points per cloud (0 without a skeleton branch).
+  uint32_t num_skeleton;
+} SpealResult;
+
 #ifdef __cplusplus
 extern "C" {
 #endif // __cplusplus
@@ -150,6 +197,29 @@ int32_t speal_model_info(const struct SpealModel *model, struct SpealModelInfo *
 // A static, NUL-terminated description of an error code ("ok" for 0, "unknown error code" for
 // codes this library does not define). Never null.
 const char *speal_error_describe(int32_t code);
+
+// Registers the `n_src` points at `src` to the `n_ref` points at `ref_points` (`x, y, z`
+// floats each) with `model` at capacity `cap`, in `workspace` (`speal_workspace_bytes` bytes,
+// 8-byte aligned). On success `*result` holds the transform mapping the source into the
+// reference frame and the counts, and every non-null array of `outputs` (may be null) its
+// items. A non-null output array shorter than its count fails with
+// `SPEAL_ERR_CAPACITY_EXCEEDED`, and nothing is written to `result`.
+//
+// # Safety
+// `model` must come from `speal_model_open`; `cap` readable; `workspace` writable for
+// `workspace_len` bytes; `src` / `ref_points` readable for `3 × n` floats; `outputs`, if
+// non-null, readable and its arrays as documented in `SpealOutputs`; `result` writable. No
+// argument may alias another.
+int32_t speal_register(const struct SpealModel *model,
+                       const struct SpealCapacity *cap,
+                       void *workspace,
+                       size_t workspace_len,
+                       const float *src,
+                       size_t n_src,
+                       const float *ref_points,
+                       size_t n_ref,
+                       const struct SpealOutputs *outputs,
+                       struct SpealResult *result);
 
 #ifdef __cplusplus
 }  // extern "C"

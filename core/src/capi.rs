@@ -344,3 +344,238 @@ pub extern "C" fn speal_error_describe(code: i32) -> *const c_char {
         .unwrap_or(c"unknown error code")
         .as_ptr()
 }
+
+/// Caller memory for the per-item results of `speal_register`. Every pointer may be null (that
+/// output is skipped); a non-null array must hold its `max_*` count of items.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct SpealOutputs {
+    /// Dense correspondences: reference points (`max_correspondences × 3` floats).
+    pub corr_ref_points: *mut f32,
+    /// Dense correspondences: source points (`max_correspondences × 3` floats).
+    pub corr_src_points: *mut f32,
+    /// Dense correspondence scores (`max_correspondences`).
+    pub corr_scores: *mut f32,
+    /// Capacity of the three correspondence arrays.
+    pub max_correspondences: u32,
+    /// Coarse correspondences: reference index (superpoint or skeleton point).
+    pub coarse_ref: *mut u32,
+    /// Coarse correspondences: source index.
+    pub coarse_src: *mut u32,
+    /// Coarse correspondence scores.
+    pub coarse_scores: *mut f32,
+    /// Coarse correspondence kinds: 0 superpoint, 1 skeleton.
+    pub coarse_kinds: *mut u8,
+    /// Capacity of the four coarse arrays.
+    pub max_coarse: u32,
+    /// Skeleton points of the reference cloud (`max_skeleton × 3`).
+    pub ref_skeleton_points: *mut f32,
+    /// Skeleton points of the source cloud (`max_skeleton × 3`).
+    pub src_skeleton_points: *mut f32,
+    /// Skeleton radii of the reference cloud (`max_skeleton`).
+    pub ref_skeleton_radii: *mut f32,
+    /// Skeleton radii of the source cloud (`max_skeleton`).
+    pub src_skeleton_radii: *mut f32,
+    /// Capacity of the four skeleton arrays.
+    pub max_skeleton: u32,
+}
+
+/// The fixed-size result of `speal_register`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct SpealResult {
+    /// The transform mapping the source cloud into the reference frame, row-major 4 × 4.
+    pub transform: [f32; 16],
+    /// Inlier count of the winning hypothesis.
+    pub inliers: u32,
+    /// Dense correspondences found.
+    pub num_correspondences: u32,
+    /// Coarse correspondences found.
+    pub num_coarse: u32,
+    /// Skeleton points per cloud (0 without a skeleton branch).
+    pub num_skeleton: u32,
+}
+
+/// Copies `src` into the caller array `dst` of capacity `max` (skipped when `dst` is null).
+///
+/// # Safety
+/// A non-null `dst` must be writable for `max` items.
+unsafe fn copy_out<T: Copy>(src: &[T], dst: *mut T, max: u32) -> Result<(), Error> {
+    if dst.is_null() {
+        return Ok(());
+    }
+    if src.len() > max as usize {
+        return Err(Error::Internal);
+    }
+    // SAFETY: `dst` is non-null and writable for `max ≥ src.len()` items (caller contract);
+    // `src` is engine memory, so the two do not overlap.
+    unsafe { core::ptr::copy_nonoverlapping(src.as_ptr(), dst, src.len()) };
+    Ok(())
+}
+
+/// Registers the `n_src` points at `src` to the `n_ref` points at `ref_points` (`x, y, z`
+/// floats each) with `model` at capacity `cap`, in `workspace` (`speal_workspace_bytes` bytes,
+/// 8-byte aligned). On success `*result` holds the transform mapping the source into the
+/// reference frame and the counts, and every non-null array of `outputs` (may be null) its
+/// items. A non-null output array shorter than its count fails with
+/// `SPEAL_ERR_CAPACITY_EXCEEDED`, and nothing is written to `result`.
+///
+/// # Safety
+/// `model` must come from `speal_model_open`; `cap` readable; `workspace` writable for
+/// `workspace_len` bytes; `src` / `ref_points` readable for `3 × n` floats; `outputs`, if
+/// non-null, readable and its arrays as documented in `SpealOutputs`; `result` writable. No
+/// argument may alias another.
+#[unsafe(no_mangle)]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn speal_register(
+    model: *const SpealModel,
+    cap: *const SpealCapacity,
+    workspace: *mut c_void,
+    workspace_len: usize,
+    src: *const f32,
+    n_src: usize,
+    ref_points: *const f32,
+    n_ref: usize,
+    outputs: *const SpealOutputs,
+    result: *mut SpealResult,
+) -> i32 {
+    code((|| {
+        if model.is_null()
+            || cap.is_null()
+            || workspace.is_null()
+            || src.is_null()
+            || ref_points.is_null()
+            || result.is_null()
+        {
+            return Err(Error::NullArgument);
+        }
+        if !(src as usize).is_multiple_of(align_of::<f32>())
+            || !(ref_points as usize).is_multiple_of(align_of::<f32>())
+        {
+            return Err(Error::MemoryMisaligned {
+                required: align_of::<f32>() as u32,
+            });
+        }
+        // SAFETY: non-null, aligned and valid per the caller's contract; `[f32; 3]` has the
+        // alignment of `f32` and no padding.
+        let (model, cap, src, rp, ws) = unsafe {
+            (
+                &(*model).model,
+                Capacity::from(cap.read()),
+                core::slice::from_raw_parts(src.cast::<crate::input::Point>(), n_src),
+                core::slice::from_raw_parts(ref_points.cast::<crate::input::Point>(), n_ref),
+                core::slice::from_raw_parts_mut(workspace.cast::<u8>(), workspace_len),
+            )
+        };
+        let outputs = if outputs.is_null() {
+            None
+        } else {
+            // SAFETY: non-null and readable per the caller's contract.
+            Some(unsafe { outputs.read() })
+        };
+        let out = crate::register(model, &cap, ws, src, rp, crate::Options::default())?;
+        let c = &out.correspondences;
+        let n_corr = c.scores.len();
+        let n_coarse = out.coarse.len();
+        let skel = out.clouds.map(|c| c.skeleton);
+        let n_skel = skel[0].map_or(0, |s| s.points.len());
+        if let Some(o) = &outputs {
+            let short = |n: usize, max: u32, ptrs: &[bool]| {
+                if ptrs.iter().any(|&p| p) && n > max as usize {
+                    Err(Error::CapacityExceeded {
+                        what: Resource::Correspondences,
+                        needed: n as u64,
+                        capacity: max as u64,
+                    })
+                } else {
+                    Ok(())
+                }
+            };
+            let set = |p: *mut f32| !p.is_null();
+            short(
+                n_corr,
+                o.max_correspondences,
+                &[
+                    set(o.corr_ref_points),
+                    set(o.corr_src_points),
+                    set(o.corr_scores),
+                ],
+            )?;
+            short(
+                n_coarse,
+                o.max_coarse,
+                &[
+                    !o.coarse_ref.is_null(),
+                    !o.coarse_src.is_null(),
+                    set(o.coarse_scores),
+                    !o.coarse_kinds.is_null(),
+                ],
+            )?;
+            if n_skel > o.max_skeleton as usize
+                && [
+                    o.ref_skeleton_points,
+                    o.src_skeleton_points,
+                    o.ref_skeleton_radii,
+                    o.src_skeleton_radii,
+                ]
+                .iter()
+                .any(|p| !p.is_null())
+            {
+                return Err(Error::CapacityExceeded {
+                    what: Resource::SkeletonPoints,
+                    needed: n_skel as u64,
+                    capacity: o.max_skeleton as u64,
+                });
+            }
+            let flat = |p: &[crate::input::Point]| -> &[f32] {
+                // SAFETY: `[f32; 3]` is three contiguous floats without padding.
+                unsafe { core::slice::from_raw_parts(p.as_ptr().cast::<f32>(), 3 * p.len()) }
+            };
+            let max3 = |m: u32| m.saturating_mul(3);
+            // SAFETY (all copies below): the arrays are writable for their documented
+            // capacities (caller contract), which the counts were checked against.
+            unsafe {
+                copy_out(
+                    flat(c.ref_points),
+                    o.corr_ref_points,
+                    max3(o.max_correspondences),
+                )?;
+                copy_out(
+                    flat(c.src_points),
+                    o.corr_src_points,
+                    max3(o.max_correspondences),
+                )?;
+                copy_out(c.scores, o.corr_scores, o.max_correspondences)?;
+                copy_out(out.coarse.ref_index, o.coarse_ref, o.max_coarse)?;
+                copy_out(out.coarse.src_index, o.coarse_src, o.max_coarse)?;
+                copy_out(out.coarse.score, o.coarse_scores, o.max_coarse)?;
+                if !o.coarse_kinds.is_null() {
+                    for p in 0..n_coarse {
+                        let kind = out.coarse.kind(p) as u8;
+                        o.coarse_kinds.add(p).write(kind);
+                    }
+                }
+                if let [Some(r), Some(s)] = skel {
+                    copy_out(flat(r.points), o.ref_skeleton_points, max3(o.max_skeleton))?;
+                    copy_out(flat(s.points), o.src_skeleton_points, max3(o.max_skeleton))?;
+                    copy_out(r.radii, o.ref_skeleton_radii, o.max_skeleton)?;
+                    copy_out(s.radii, o.src_skeleton_radii, o.max_skeleton)?;
+                }
+            }
+        }
+        let mut transform = [0.0f32; 16];
+        for (row, t) in transform.chunks_exact_mut(4).zip(out.transform.iter()) {
+            row.copy_from_slice(t);
+        }
+        let r = SpealResult {
+            transform,
+            inliers: out.inliers,
+            num_correspondences: n_corr as u32,
+            num_coarse: n_coarse as u32,
+            num_skeleton: n_skel as u32,
+        };
+        // SAFETY: non-null and writable per the caller's contract.
+        unsafe { result.write(r) };
+        Ok(())
+    })())
+}

@@ -5,7 +5,8 @@
 //! GeoTransformer (SPEAL_SPEC rule zero).
 //!
 //! The pipeline, one module per stage:
-//! pyramid → [`backbone`] → [`skeleton`] → [`transformer`] → matching → registration;
+//! pyramid → [`backbone`] → [`skeleton`] → [`transformer`] → [`matching`] →
+//! [`registration`], chained end to end by [`register()`];
 //! at the edges the weight [`blob`] format and the C ABI (`capi`, feature `capi`).
 //!
 //! * [`Model::open`] verifies a blob and resolves every tensor in place (no copy).
@@ -33,6 +34,7 @@ pub mod matching;
 pub mod model;
 pub mod nn;
 pub mod pyramid;
+pub mod register;
 pub mod registration;
 pub mod skeleton;
 pub mod tensor;
@@ -45,4 +47,5 @@ pub mod capi;
 pub use config::{ModelConfig, Preset};
 pub use error::{Error, Result};
 pub use model::Model;
+pub use register::{Options, RegisterOutput, register};
 pub use workspace::{Capacity, workspace_bytes};

@@ -276,7 +276,7 @@ macro_rules! region_count {
 }
 
 /// Region `i` of the stages after the pyramid, in pipeline order: backbone, skeleton,
-/// transformer.
+/// transformer, matching, registration.
 const fn stage_region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
     let mut i = i;
     let n = region_count!(crate::backbone::plan::region, config, cap);
@@ -289,7 +289,17 @@ const fn stage_region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<
         return crate::skeleton::plan::region(config, cap, i);
     }
     i -= n;
-    crate::transformer::plan::region(config, cap, i)
+    let n = region_count!(crate::transformer::plan::region, config, cap);
+    if i < n {
+        return crate::transformer::plan::region(config, cap, i);
+    }
+    i -= n;
+    let n = region_count!(crate::matching::plan::region, config, cap);
+    if i < n {
+        return crate::matching::plan::region(config, cap, i);
+    }
+    i -= n;
+    crate::registration::plan::region(config, cap, i)
 }
 
 /// The largest neighbour limit over the stages.

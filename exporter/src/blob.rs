@@ -236,6 +236,28 @@ impl SplitMix64 {
     }
 }
 
+impl SplitMix64 {
+    /// Values for the tensor `name` of `shape` at the scale a network keeps its activations
+    /// in: the official `div_term` for the positional encoding, uniform in ±1/√fan_in for
+    /// matrices (PyTorch's Linear default), uniform in [-1, 1) otherwise.
+    pub fn scaled_values(&mut self, name: &str, shape: Shape) -> Vec<f32> {
+        let n = shape.numel().unwrap_or(0);
+        if name.ends_with("div_term") {
+            let d = 2 * n;
+            return (0..n)
+                .map(|i| (-(2.0 * i as f64) * (10000f64).ln() / d as f64).exp() as f32)
+                .collect();
+        }
+        let dims = shape.dims();
+        let s = if dims.len() == 2 {
+            1.0 / (dims[1].max(1) as f32).sqrt()
+        } else {
+            1.0
+        };
+        (0..n).map(|_| s * self.next_f32()).collect()
+    }
+}
+
 /// A blob for `config` with uniform random weights in [-1, 1) from `seed`.
 pub fn random_blob(config: &ModelConfig, dtype: DType, seed: u64) -> Result<Vec<u8>, WriteError> {
     let mut rng = SplitMix64(seed);

@@ -1,6 +1,7 @@
 //! `speal`: register point clouds, inspect and export models.
 //!
-//! Exit codes: 0 success, 1 failure (message on stderr), 2 usage error, 3 not yet implemented.
+//! Exit codes: 0 success, 1 failure (message on stderr), 2 usage error, 3 not yet implemented
+//! (including `register` without `--model`: there is no embedded default model yet).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -14,6 +15,8 @@ use speal_exporter::export::{self, ExportOptions};
 use speal_exporter::import::BaseConfig;
 use speal_exporter::info;
 
+mod register;
+
 #[derive(Parser)]
 #[command(name = "speal", version, about = "SPEAL point cloud registration")]
 struct Cli {
@@ -25,8 +28,8 @@ struct Cli {
 enum Command {
     /// Show a model blob's configuration, tensors and workspace size.
     Info(InfoArgs),
-    /// Register SRC to REF (arrives with the registration issue).
-    Register(Rest),
+    /// Register SRC to REF: print the 4×4 transform mapping SRC into REF's frame.
+    Register(RegisterArgs),
     /// Evaluate a model on a benchmark (arrives with the registration issue).
     Eval(Rest),
     /// Convert a checkpoint (.pth, .pth.tar, .safetensors) into a model blob.
@@ -59,6 +62,35 @@ struct InfoArgs {
     /// Also write a C header with `#define`s for firmware.
     #[arg(long, value_name = "FILE")]
     c_header: Option<PathBuf>,
+}
+
+#[derive(Args)]
+#[command(
+    after_help = "The workspace is sized for the larger cloud at every pyramid level \
+(Capacity::for_points(max(n_ref, n_src))), a safe choice on a host with ample memory.\n\
+Clouds: .ply, .pcd, .las, .laz, KITTI .bin, .npy, .xyz, .txt. Exit codes: 0 success, \
+1 failure, 2 usage error, 3 no default model yet (pass --model)."
+)]
+struct RegisterArgs {
+    /// Model blob. There is no embedded trained default model yet, so this is required in
+    /// practice (without it the command exits with code 3).
+    #[arg(long, value_name = "MODEL.speal")]
+    model: Option<PathBuf>,
+    /// Source cloud, mapped into the reference frame by the printed transform.
+    src: PathBuf,
+    /// Reference cloud.
+    #[arg(value_name = "REF")]
+    reference: PathBuf,
+    /// Write the transform, inlier and correspondence counts, errors and timings as JSON.
+    #[arg(long, value_name = "OUT.json")]
+    json: Option<PathBuf>,
+    /// Write the intermediate results as .npy files into DIR (created if missing).
+    #[arg(long, value_name = "DIR")]
+    dump: Option<PathBuf>,
+    /// Ground-truth 4×4 transform (16 numbers as text, or a .npy): adds RRE (degrees) and
+    /// RTE (metres).
+    #[arg(long, value_name = "FILE")]
+    gt: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -111,7 +143,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Command::Info(a) => run_info(a),
-        Command::Register(_) => not_yet("register", "the registration issue (end-to-end register)"),
+        Command::Register(a) => run_register(a),
         Command::Eval(_) => not_yet("eval", "the registration issue (end-to-end register)"),
         Command::Export(a) => run_export(a),
         Command::Train(_) => not_yet("train", "the trainer"),
@@ -122,6 +154,31 @@ fn main() -> ExitCode {
 fn not_yet(cmd: &str, issue: &str) -> ExitCode {
     eprintln!("speal {cmd}: not yet implemented (arrives with {issue})");
     ExitCode::from(EXIT_NOT_IMPLEMENTED)
+}
+
+fn run_register(a: RegisterArgs) -> ExitCode {
+    let Some(model) = a.model.as_deref() else {
+        eprintln!(
+            "speal register: no default model: an embedded trained default model is not yet \
+             implemented; pass --model MODEL.speal (a blob from `speal export`)"
+        );
+        return ExitCode::from(EXIT_NOT_IMPLEMENTED);
+    };
+    let req = register::Request {
+        model,
+        src: &a.src,
+        reference: &a.reference,
+        json: a.json.as_deref(),
+        dump: a.dump.as_deref(),
+        gt: a.gt.as_deref(),
+    };
+    match register::run(&req) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(register::Failure(msg)) => {
+            eprintln!("speal register: {msg}");
+            ExitCode::from(EXIT_FAILURE)
+        }
+    }
 }
 
 fn run_export(a: ExportArgs) -> ExitCode {

@@ -41,34 +41,42 @@ fn header_is_current() {
     );
 }
 
-/// Builds `libspeal.a` in its own target directory (the outer cargo holds the main one).
-fn build_staticlib() -> PathBuf {
+/// Builds `libspeal.a` in its own target directory (the outer cargo holds the main one):
+/// the debug build of the no_std engine, or (`hosted`) the release build with the engine's
+/// `std` feature, which runs the same kernels as the Rust API in these tests.
+fn build_staticlib(hosted: bool) -> PathBuf {
     let root = workspace_root();
-    let target = root.join("target").join("c-abi");
+    let target = root
+        .join("target")
+        .join(if hosted { "c-abi-std" } else { "c-abi" });
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let status = Command::new(cargo)
-        .current_dir(&root)
+    let mut cmd = Command::new(cargo);
+    cmd.current_dir(&root)
         .args(["build", "-q", "-p", "speal-ffi", "--target-dir"])
-        .arg(&target)
-        .status()
-        .expect("running cargo");
+        .arg(&target);
+    if hosted {
+        cmd.args(["--release", "--features", "std"]);
+    }
+    let status = cmd.status().expect("running cargo");
     assert!(status.success(), "building speal-ffi failed");
-    target.join("debug").join("libspeal.a")
+    target
+        .join(if hosted { "release" } else { "debug" })
+        .join("libspeal.a")
 }
 
-fn compile_c(lib: &Path, out: &Path) {
+fn compile_c(source: &str, lib: &Path, out: &Path) {
     let root = workspace_root();
     let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
     let status = Command::new(cc)
         .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-O1", "-I"])
         .arg(root.join("core/include"))
-        .arg(root.join("host-tests/c/abi_smoke.c"))
+        .arg(root.join("host-tests/c").join(source))
         .arg(lib)
         .args(["-lpthread", "-ldl", "-lm", "-o"])
         .arg(out)
         .status()
         .expect("running the C compiler");
-    assert!(status.success(), "compiling abi_smoke.c failed");
+    assert!(status.success(), "compiling {source} failed");
 }
 
 fn value<'a>(out: &'a str, key: &str) -> &'a str {
@@ -81,7 +89,7 @@ fn value<'a>(out: &'a str, key: &str) -> &'a str {
 fn c_program_matches_the_rust_api() {
     let dir = tempfile::tempdir().unwrap();
     let exe = dir.path().join("abi_smoke");
-    compile_c(&build_staticlib(), &exe);
+    compile_c("abi_smoke.c", &build_staticlib(false), &exe);
 
     let config = Preset::SpealKittiSmall.config();
     let bytes = random_blob(&config, DType::F16, 11).unwrap();
@@ -148,4 +156,151 @@ fn c_program_matches_the_rust_api() {
     );
     assert_eq!(value(&out, "describe_30"), "null pointer argument");
     assert_eq!(value(&out, "describe_9999"), "unknown error code");
+}
+
+/// Hex float as C's `%a` prints it, for exact comparison.
+fn hex(x: f64) -> String {
+    if x == 0.0 {
+        return if x.is_sign_negative() {
+            "-0x0p+0"
+        } else {
+            "0x0p+0"
+        }
+        .into();
+    }
+    let bits = x.to_bits();
+    let sign = if bits >> 63 == 1 { "-" } else { "" };
+    let exp = ((bits >> 52) & 0x7ff) as i64 - 1023;
+    let mut mant = bits & ((1u64 << 52) - 1);
+    let mut digits = 13;
+    while digits > 0 && mant & 0xf == 0 {
+        mant >>= 4;
+        digits -= 1;
+    }
+    if digits == 0 {
+        format!("{sign}0x1p{exp:+}")
+    } else {
+        format!("{sign}0x1.{mant:0digits$x}p{exp:+}")
+    }
+}
+
+#[test]
+fn c_program_registers_a_real_pair_as_the_rust_api_does() {
+    use speal_core::{Options, register};
+    let dir = tempfile::tempdir().unwrap();
+    let exe = dir.path().join("register");
+    compile_c("register.c", &build_staticlib(true), &exe);
+
+    let case = "geotransformer_3dmatch_small";
+    let blob = speal_host_tests::golden_blob(case);
+    let blob_path = dir.path().join("model.speal");
+    std::fs::write(&blob_path, blob.as_slice()).unwrap();
+    let model = Model::open(blob.as_slice()).unwrap();
+    let data =
+        speal_host_tests::shared_dir().join("data/3dmatch/fragments_2p5cm/7-scenes-redkitchen");
+    let load = |n: &str| {
+        speal_exporter::cloud::read_cloud(&data.join(n))
+            .unwrap()
+            .points
+    };
+    let (src, reference) = (load("cloud_bin_5.npy"), load("cloud_bin_0.npy"));
+    let write = |name: &str, p: &[[f32; 3]]| {
+        let path = dir.path().join(name);
+        std::fs::write(&path, bytemuck::cast_slice::<[f32; 3], u8>(p)).unwrap();
+        path
+    };
+    let (src_path, ref_path) = (write("src.f32", &src), write("ref.f32", &reference));
+
+    let run = Command::new(&exe)
+        .args([&blob_path, &src_path, &ref_path])
+        .output()
+        .unwrap();
+    let out = String::from_utf8(run.stdout).unwrap();
+    assert!(
+        run.status.success(),
+        "{out}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+
+    let cap = Capacity::geometric(src.len().max(reference.len()) as u32, 2);
+    let config = model.config();
+    let bytes = workspace_bytes(config, &cap);
+    assert_eq!(value(&out, "workspace_bytes"), bytes.to_string());
+    let mut arena = vec![0u64; bytes / 8 + 1];
+    let r = register(
+        &model,
+        &cap,
+        bytemuck::cast_slice_mut(&mut arena),
+        &src,
+        &reference,
+        Options::default(),
+    )
+    .unwrap();
+    assert_eq!(value(&out, "register"), "0");
+    for (i, &t) in r.transform.iter().flatten().enumerate() {
+        assert_eq!(
+            value(&out, &format!("t{i}")),
+            hex(t as f64),
+            "transform entry {i}"
+        );
+    }
+    let c = &r.correspondences;
+    assert_eq!(value(&out, "inliers"), r.inliers.to_string());
+    assert_eq!(
+        value(&out, "num_correspondences"),
+        c.scores.len().to_string()
+    );
+    assert_eq!(value(&out, "num_coarse"), r.coarse.len().to_string());
+    let score_sum: f64 = c.scores.iter().map(|&s| s as f64).sum();
+    let mut point_sum = 0.0f64;
+    for (a, b) in c.ref_points.iter().zip(c.src_points) {
+        for k in 0..3 {
+            point_sum += a[k] as f64 - b[k] as f64;
+        }
+    }
+    assert_eq!(value(&out, "score_sum"), hex(score_sum));
+    assert_eq!(value(&out, "point_sum"), hex(point_sum));
+    let mut hash = 0u64;
+    for p in 0..r.coarse.len() {
+        let e = r.coarse.get(p).unwrap();
+        hash = hash
+            .wrapping_mul(1_000_003)
+            .wrapping_add((e.ref_index as u64).wrapping_mul(65_599))
+            .wrapping_add(e.src_index as u64)
+            .wrapping_add(e.kind as u64);
+    }
+    assert_eq!(value(&out, "coarse_hash"), hash.to_string());
+    println!(
+        "C and Rust agree: {} correspondences, {} inliers, transform {:?}",
+        c.scores.len(),
+        r.inliers,
+        r.transform
+    );
+
+    let code = |e: Error| e.code().to_string();
+    assert_eq!(value(&out, "null"), code(Error::NullArgument));
+    let exceeded = code(Error::CapacityExceeded {
+        what: speal_core::error::Resource::Bytes,
+        needed: 0,
+        capacity: 0,
+    });
+    assert_eq!(value(&out, "small_workspace"), exceeded);
+    assert_eq!(
+        value(&out, "nan"),
+        code(Error::NonFiniteCoordinate {
+            cloud: speal_core::error::CloudId::Src,
+            index: 1
+        })
+    );
+    assert_eq!(value(&out, "short_outputs"), exceeded);
+    assert_eq!(
+        value(&out, "few_points"),
+        code(Error::TooFewPoints {
+            cloud: speal_core::error::CloudId::Src,
+            what: speal_core::error::Shortage::FinePoints,
+            needed: 0,
+            found: 0
+        })
+    );
+    assert_eq!(value(&out, "result_untouched"), "1");
 }

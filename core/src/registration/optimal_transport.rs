@@ -63,12 +63,13 @@ const SCALE_MAX: f32 = f32::from_bits((127 + 30) << 23);
 pub const VECTORS: usize = 6;
 
 /// How the Sinkhorn iteration is computed (module docs).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum SinkhornMode {
     /// The log-domain iteration of the facts, literally, in f64 (module docs).
     Log,
     /// The exp-domain iteration (module docs); a pair with a non-finite score or α falls back to
-    /// [`SinkhornMode::Log`].
+    /// [`SinkhornMode::Log`]. The default.
+    #[default]
     Fast,
 }
 

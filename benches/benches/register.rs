@@ -1,0 +1,108 @@
+//! End-to-end `register` of the full KITTI layout on the benchmark pair (random weights of the
+//! official shapes), with the skeleton branch off (`geotransformer-kitti`) and on
+//! (`speal-kitti`).
+//!
+//! Budget (issue: registration): ≤ 2.0 s end to end on one thread, workspace ≤ 64 MiB at a
+//! capacity of 2 × 20k input points (`Capacity::geometric(20_000, 2)`; weights read in place,
+//! not counted). The summary prints both and the workspace this input needs.
+
+use std::time::Instant;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use speal_benches::bench_pair;
+use speal_core::tensor::DType;
+use speal_core::workspace::{Capacity, workspace_bytes};
+use speal_core::{Model, ModelConfig, Options, register};
+use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
+
+const BUDGET_S: f64 = 2.0;
+const BUDGET_BYTES: usize = 64 << 20;
+
+/// Random weights of `config`'s shapes ([`SplitMix64::scaled_values`]).
+fn random_model(config: &ModelConfig, seed: u64) -> AlignedBytes {
+    let mut rng = SplitMix64(seed);
+    let bytes = blob_from_fn(config, DType::F32, |name, shape| {
+        rng.scaled_values(name, shape)
+    })
+    .unwrap();
+    AlignedBytes::copy_from(&bytes)
+}
+
+fn bench(c: &mut Criterion) {
+    let (r, s) = bench_pair();
+    // The planning rule of the budget (levels halve), at this input's size.
+    let cap = Capacity::geometric(r.len().max(s.len()) as u32, 2);
+    let setups = [
+        ("geotransformer_kitti", ModelConfig::geotransformer_kitti()),
+        ("speal_kitti", ModelConfig::speal_kitti()),
+    ];
+    let blobs: Vec<AlignedBytes> = setups.iter().map(|(_, c)| random_model(c, 3)).collect();
+    let mut g = c.benchmark_group("kitti_bench_register");
+    g.sample_size(10);
+    for ((name, config), blob) in setups.iter().zip(&blobs) {
+        let model = Model::open(blob.as_slice()).unwrap();
+        let mut arena = vec![0u64; workspace_bytes(config, &cap) / 8 + 1];
+        g.bench_function(*name, |b| {
+            b.iter(|| {
+                let out = register(
+                    &model,
+                    &cap,
+                    bytemuck::cast_slice_mut(&mut arena),
+                    &s,
+                    &r,
+                    Options::default(),
+                )
+                .unwrap();
+                out.inliers
+            })
+        });
+    }
+    g.finish();
+    if std::env::var_os("SPEAL_BENCH_NO_SUMMARY").is_some() {
+        return;
+    }
+    println!("points: ref {}, src {}", r.len(), s.len());
+    for ((name, config), blob) in setups.iter().zip(&blobs) {
+        let model = Model::open(blob.as_slice()).unwrap();
+        let mut arena = vec![0u64; workspace_bytes(config, &cap) / 8 + 1];
+        let mut runs = [0.0f64; 3];
+        let mut summary = (0, 0);
+        for t in runs.iter_mut() {
+            let t0 = Instant::now();
+            let out = register(
+                &model,
+                &cap,
+                bytemuck::cast_slice_mut(&mut arena),
+                &s,
+                &r,
+                Options::default(),
+            )
+            .unwrap();
+            *t = t0.elapsed().as_secs_f64();
+            summary = (out.correspondences.scores.len(), out.inliers);
+        }
+        runs.sort_by(f64::total_cmp);
+        let planned = workspace_bytes(config, &Capacity::geometric(20_000, 2));
+        println!(
+            "{name}: {:.3} s median of 3 (budget {BUDGET_S} s: {}), {} correspondences, {} inliers; \
+             workspace at 2×20k points {planned} B (budget {BUDGET_BYTES} B: {}), for this input {} B",
+            runs[1],
+            if runs[1] <= BUDGET_S {
+                "within"
+            } else {
+                "OVER"
+            },
+            summary.0,
+            summary.1,
+            if planned <= BUDGET_BYTES {
+                "within"
+            } else {
+                "OVER"
+            },
+            workspace_bytes(config, &cap),
+        );
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -1,0 +1,151 @@
+//! End-to-end registration (spec §1): pyramid → backbone → SEM → transformer → matching →
+//! registration, every stage in the one caller arena, in the order of
+//! [`crate::workspace::region`].
+
+use crate::backbone;
+use crate::error::{Error, Result};
+use crate::input::Point;
+use crate::matching::{self, HybridSet, MatchInput};
+use crate::model::Model;
+use crate::pyramid;
+use crate::registration::{self, FineCloud, PatchPairs, SinkhornMode, Transform};
+use crate::skeleton::{self, Skeleton};
+use crate::transformer::{self, CloudFeatures, CloudInput, EmbeddingMode};
+use crate::workspace::{Capacity, Carver};
+
+/// How the numerically equivalent variants of two stages are evaluated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Options {
+    /// Structure embeddings (spec §3.6); the tabulated default is within 1e-6 of the exact
+    /// mode on the final features.
+    pub embedding: EmbeddingMode,
+    /// Optimal transport (facts §5.4); the fast default is within 1e-5 of the 100-iteration
+    /// log-domain result.
+    pub sinkhorn: SinkhornMode,
+}
+
+/// The per-cloud intermediate results a caller may want to inspect (`[ref, src]` each).
+#[derive(Debug, Clone, Copy)]
+pub struct CloudResults<'w> {
+    /// Superpoints (the coarsest pyramid level).
+    pub nodes: &'w [Point],
+    /// Fine points (pyramid level 1).
+    pub fine: &'w [Point],
+    /// L2-normalised superpoint features `H` (`nodes × output_dim`).
+    pub feats_c: &'w [f32],
+    /// Fine features (`fine × backbone output_dim`, unnormalised).
+    pub feats_f: &'w [f32],
+    /// The cloud's skeleton (skeleton models).
+    pub skeleton: Option<Skeleton<'w>>,
+    /// L2-normalised skeletal features `H_s` (`N_s × output_dim`; empty without a skeleton).
+    pub skeleton_feats: &'w [f32],
+}
+
+/// What [`register`] returns, borrowed from the arena.
+#[derive(Debug, Clone, Copy)]
+pub struct RegisterOutput<'w> {
+    /// The rigid transform mapping the source cloud into the reference frame.
+    pub transform: Transform,
+    /// Inlier count of the winning hypothesis (facts §5.5).
+    pub inliers: u32,
+    /// Dense correspondences: reference points, source points, scores.
+    pub correspondences: registration::Registration<'w>,
+    /// The hybrid coarse correspondences with their kind (spec §4).
+    pub coarse: HybridSet<'w>,
+    /// Intermediate results of the reference cloud, then the source cloud.
+    pub clouds: [CloudResults<'w>; 2],
+}
+
+/// Registers `src` to `ref_points`: the transform mapping `src` into the frame of
+/// `ref_points`, with everything in between, computed in `arena`
+/// ([`crate::workspace_bytes`] bytes for `model.config()` and `cap`).
+///
+/// Errors: every input check of the stages (non-finite coordinates, too few points at a
+/// level, capacities exceeded, correspondences beyond the capacity), a too short or
+/// misaligned arena ([`Error::CapacityExceeded`] with `Bytes`, [`Error::Misaligned`]).
+pub fn register<'w>(
+    model: &Model<'_>,
+    cap: &Capacity,
+    arena: &'w mut [u8],
+    src: &[Point],
+    ref_points: &[Point],
+    options: Options,
+) -> Result<RegisterOutput<'w>> {
+    let config = model.config();
+    let weights = model.weights();
+    let needed = crate::workspace_bytes(config, cap);
+    if arena.len() < needed {
+        return Err(Error::CapacityExceeded {
+            what: crate::error::Resource::Bytes,
+            needed: needed as u64,
+            capacity: arena.len() as u64,
+        });
+    }
+    let mut carver = Carver::new(arena)?;
+    let carver = &mut carver;
+    let pyr = pyramid::build::build(config, cap, carver, ref_points, src)?;
+    let out = backbone::forward(config, cap, &weights.backbone, &pyr, carver, |_, _, _| {})?;
+    let last = config.num_stages() - 1;
+    let split = |level: usize, feats: &'w [f32], width: usize| {
+        let lv = pyr.levels[level];
+        let (pr, ps) = lv.points.split_at(lv.n_ref);
+        let (fr, fs) = feats.split_at(lv.n_ref * width);
+        ([pr, ps], [fr, fs])
+    };
+    let (nodes, feats_c) = split(last, out.feats_c, config.coarse_channels());
+    let (fine, feats_f) = split(1, out.feats_f, config.backbone.output_dim as usize);
+    let clouds = [0, 1].map(|c| CloudInput {
+        points: nodes[c],
+        feats: feats_c[c],
+    });
+    let skeletons = skeleton::extract(config, cap, weights.sem.as_ref(), clouds, carver)?;
+    let features: [CloudFeatures<'w>; 2] = transformer::forward(
+        config,
+        cap,
+        &weights.transformer,
+        options.embedding,
+        clouds,
+        skeletons.as_ref(),
+        carver,
+        |_, _, _, _| {},
+    )?;
+    let inputs = [
+        MatchInput::from_features(config, fine[0], &features[0])?,
+        MatchInput::from_features(config, fine[1], &features[1])?,
+    ];
+    let m = matching::match_coarse(config, cap, inputs, carver)?;
+    let alpha = registration::alpha(weights)?;
+    let fine_clouds = [0, 1].map(|c| FineCloud {
+        points: fine[c],
+        feats: feats_f[c],
+    });
+    let pairs = PatchPairs {
+        ref_patches: m.hybrid.ref_patches,
+        src_patches: m.hybrid.src_patches,
+    };
+    let reg = registration::register(
+        config,
+        cap,
+        alpha,
+        options.sinkhorn,
+        fine_clouds,
+        pairs,
+        carver,
+        |_| {},
+    )?;
+    let results = [0, 1].map(|c| CloudResults {
+        nodes: nodes[c],
+        fine: fine[c],
+        feats_c: inputs[c].feats,
+        feats_f: feats_f[c],
+        skeleton: skeletons.map(|s| s[c]),
+        skeleton_feats: inputs[c].skeleton_feats,
+    });
+    Ok(RegisterOutput {
+        transform: reg.transform,
+        inliers: reg.inliers,
+        correspondences: reg,
+        coarse: m.hybrid,
+        clouds: results,
+    })
+}

@@ -1,0 +1,329 @@
+//! `speal register`: load a model blob and two clouds, run the engine, report the transform and
+//! optionally write a JSON summary, `.npy` dumps of the intermediate results and the error
+//! against a ground-truth transform.
+
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use npyz::WriterBuilder;
+use serde_json::json;
+use speal_core::error::CloudId;
+use speal_core::input::Point;
+use speal_core::{Capacity, Error, Model, Options, RegisterOutput, workspace_bytes};
+use speal_exporter::blob::AlignedBytes;
+use speal_exporter::cloud::read_cloud;
+
+/// A failure: the message on stderr, exit code 1.
+#[derive(Debug)]
+pub struct Failure(pub String);
+
+type Res<T> = Result<T, Failure>;
+
+fn fail<T>(msg: impl Into<String>) -> Res<T> {
+    Err(Failure(msg.into()))
+}
+
+/// What the command was asked to do.
+pub struct Request<'a> {
+    /// Model blob.
+    pub model: &'a Path,
+    /// Source cloud (mapped into the reference frame).
+    pub src: &'a Path,
+    /// Reference cloud.
+    pub reference: &'a Path,
+    /// JSON summary output.
+    pub json: Option<&'a Path>,
+    /// Directory for `.npy` dumps.
+    pub dump: Option<&'a Path>,
+    /// Ground-truth transform.
+    pub gt: Option<&'a Path>,
+}
+
+/// Rotation error (degrees) and translation error (metres) of `t` against `gt`.
+pub fn rre_rte(t: &[[f32; 4]; 4], gt: &[[f64; 4]; 4]) -> (f64, f64) {
+    let mut trace = 0.0f64;
+    for i in 0..3 {
+        for k in 0..3 {
+            trace += gt[k][i] * f64::from(t[k][i]);
+        }
+    }
+    let cos = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0);
+    let rre = cos.acos().to_degrees();
+    let rte = (0..3)
+        .map(|i| (f64::from(t[i][3]) - gt[i][3]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    (rre, rte)
+}
+
+/// Reads a 4×4 transform: a `.npy` (float32/float64, shape 4×4) or text with 16 numbers
+/// separated by whitespace and/or commas (`#` starts a comment).
+pub fn read_transform(path: &Path) -> Res<[[f64; 4]; 4]> {
+    let p = path.display();
+    let bytes = std::fs::read(path).map_err(|e| Failure(format!("{p}: cannot read file: {e}")))?;
+    let values: Vec<f64> = if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("npy"))
+    {
+        read_npy_4x4(&bytes).map_err(|e| Failure(format!("{p}: malformed NPY transform: {e}")))?
+    } else {
+        let text = std::str::from_utf8(&bytes)
+            .map_err(|_| Failure(format!("{p}: transform file is not UTF-8 text")))?;
+        let mut v = Vec::new();
+        for line in text.lines() {
+            let line = line.split('#').next().unwrap_or("");
+            for tok in line.split(|c: char| c.is_whitespace() || c == ',') {
+                if tok.is_empty() {
+                    continue;
+                }
+                let x: f64 = tok
+                    .parse()
+                    .map_err(|_| Failure(format!("{p}: `{tok}` is not a number")))?;
+                v.push(x);
+            }
+        }
+        v
+    };
+    if values.len() != 16 {
+        return fail(format!(
+            "{p}: expected a 4×4 transform (16 numbers), found {} numbers",
+            values.len()
+        ));
+    }
+    if values.iter().any(|v| !v.is_finite()) {
+        return fail(format!("{p}: transform has a non-finite entry"));
+    }
+    let mut m = [[0.0; 4]; 4];
+    for (i, row) in m.iter_mut().enumerate() {
+        row.copy_from_slice(&values[i * 4..i * 4 + 4]);
+    }
+    Ok(m)
+}
+
+fn read_npy_4x4(bytes: &[u8]) -> Result<Vec<f64>, String> {
+    let npy = npyz::NpyFile::new(bytes).map_err(|e| e.to_string())?;
+    if npy.shape() != [4, 4] {
+        return Err(format!("shape {:?}, expected [4, 4]", npy.shape()));
+    }
+    let fortran = npy.order() == npyz::Order::Fortran;
+    let descr = npy.dtype().descr();
+    let mut v: Vec<f64> = match descr.as_str() {
+        "'<f8'" | "'>f8'" => npy.into_vec::<f64>().map_err(|e| e.to_string())?,
+        "'<f4'" | "'>f4'" => npy
+            .into_vec::<f32>()
+            .map_err(|e| e.to_string())?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        other => return Err(format!("dtype {other}, expected float32 or float64")),
+    };
+    if v.len() != 16 {
+        return Err(format!("{} values, expected 16", v.len()));
+    }
+    if fortran {
+        let c = v.clone();
+        for i in 0..4 {
+            for k in 0..4 {
+                v[i * 4 + k] = c[k * 4 + i];
+            }
+        }
+    }
+    Ok(v)
+}
+
+fn load_cloud(path: &Path) -> Res<Vec<Point>> {
+    let cloud = read_cloud(path).map_err(|e| Failure(e.to_string()))?;
+    if cloud.dropped_non_finite > 0 {
+        return fail(format!(
+            "{}: {} point(s) with a NaN or infinite coordinate",
+            path.display(),
+            cloud.dropped_non_finite
+        ));
+    }
+    if cloud.points.is_empty() {
+        return fail(format!("{}: the cloud has no points", path.display()));
+    }
+    Ok(cloud.points)
+}
+
+/// Runs the command; the report goes to stdout.
+pub fn run(req: &Request<'_>) -> Res<()> {
+    let t_load = Instant::now();
+    let mp = req.model.display();
+    let blob = AlignedBytes::read(req.model)
+        .map_err(|e| Failure(format!("{mp}: cannot read file: {e}")))?;
+    let model = Model::open(blob.as_slice()).map_err(|e| Failure(format!("{mp}: {e}")))?;
+    let gt = req.gt.map(read_transform).transpose()?;
+    let src = load_cloud(req.src)?;
+    let ref_points = load_cloud(req.reference)?;
+    let load_s = t_load.elapsed().as_secs_f64();
+
+    let config = model.config();
+    let mut cap = Capacity::for_points(src.len().max(ref_points.len()) as u32);
+    cap.skeleton = cap.skeleton.max(u32::from(config.skeleton.num_skeleton));
+    cap.validate(config)
+        .map_err(|e| Failure(format!("{mp}: capacity for these clouds: {e}")))?;
+    let bytes = workspace_bytes(config, &cap);
+    let mut arena = vec![0u64; bytes.div_ceil(8)];
+
+    let t_reg = Instant::now();
+    let out = speal_core::register(
+        &model,
+        &cap,
+        bytemuck::cast_slice_mut(&mut arena),
+        &src,
+        &ref_points,
+        Options::default(),
+    )
+    .map_err(|e| Failure(engine_message(&e, req)))?;
+    let register_s = t_reg.elapsed().as_secs_f64();
+
+    let dense = out.correspondences.scores.len();
+    let coarse = out.coarse.len();
+    let coarse_skeleton = coarse - out.coarse.num_superpoint.min(coarse);
+    let errors = gt.map(|g| rre_rte(&out.transform, &g));
+
+    println!("transform (src → ref):");
+    for row in &out.transform {
+        println!(
+            "  {:>12.6} {:>12.6} {:>12.6} {:>12.6}",
+            row[0], row[1], row[2], row[3]
+        );
+    }
+    println!(
+        "points: ref {}, src {}; workspace bytes: {bytes}",
+        ref_points.len(),
+        src.len()
+    );
+    println!(
+        "correspondences: {dense} dense, {coarse} coarse ({coarse_skeleton} skeleton); inliers: {}",
+        out.inliers
+    );
+    if let Some((rre, rte)) = errors {
+        println!("RRE: {rre:.4} deg, RTE: {rte:.4} m");
+    }
+    println!("time: register {register_s:.3} s (load {load_s:.3} s)");
+
+    if let Some(path) = req.json {
+        let mut doc = json!({
+            "model": req.model.display().to_string(),
+            "src": req.src.display().to_string(),
+            "ref": req.reference.display().to_string(),
+            "transform": out.transform,
+            "inliers": out.inliers,
+            "correspondences": {
+                "dense": dense,
+                "coarse": coarse,
+                "coarse_skeleton": coarse_skeleton,
+            },
+            "points": { "ref": ref_points.len(), "src": src.len() },
+            "workspace_bytes": bytes,
+            "time": { "register_s": register_s, "load_s": load_s },
+        });
+        if let Some((rre, rte)) = errors {
+            doc["rre_deg"] = json!(rre);
+            doc["rte_m"] = json!(rte);
+        }
+        let text = serde_json::to_string_pretty(&doc)
+            .map_err(|e| Failure(format!("{}: {e}", path.display())))?;
+        std::fs::write(path, text + "\n")
+            .map_err(|e| Failure(format!("{}: cannot write file: {e}", path.display())))?;
+    }
+    if let Some(dir) = req.dump {
+        dump(dir, &out)?;
+    }
+    Ok(())
+}
+
+fn engine_message(e: &Error, req: &Request<'_>) -> String {
+    let cloud = match *e {
+        Error::EmptyCloud { cloud }
+        | Error::NonFiniteCoordinate { cloud, .. }
+        | Error::TooFewPoints { cloud, .. } => Some(cloud),
+        _ => None,
+    };
+    match cloud {
+        Some(CloudId::Ref) => format!("{}: {e}", req.reference.display()),
+        Some(CloudId::Src) => format!("{}: {e}", req.src.display()),
+        None => format!(
+            "registering {} to {} with {}: {e}",
+            req.src.display(),
+            req.reference.display(),
+            req.model.display()
+        ),
+    }
+}
+
+fn write_npy<T: npyz::AutoSerialize + Copy>(
+    dir: &Path,
+    name: &str,
+    shape: &[u64],
+    data: &[T],
+) -> Res<()> {
+    let path: PathBuf = dir.join(format!("{name}.npy"));
+    let err = |e: std::io::Error| Failure(format!("{}: cannot write file: {e}", path.display()));
+    let file = File::create(&path).map_err(err)?;
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(BufWriter::new(file))
+        .begin_nd()
+        .map_err(err)?;
+    w.extend(data.iter().copied()).map_err(err)?;
+    w.finish().map_err(err)
+}
+
+fn write_points(dir: &Path, name: &str, points: &[Point]) -> Res<()> {
+    let flat: &[f32] = bytemuck::cast_slice(points);
+    write_npy(dir, name, &[points.len() as u64, 3], flat)
+}
+
+fn write_rows(dir: &Path, name: &str, rows: usize, data: &[f32]) -> Res<()> {
+    let width = data.len().checked_div(rows).unwrap_or(0);
+    write_npy(dir, name, &[rows as u64, width as u64], data)
+}
+
+fn dump(dir: &Path, out: &RegisterOutput<'_>) -> Res<()> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| Failure(format!("{}: cannot create directory: {e}", dir.display())))?;
+    for (side, c) in ["ref", "src"].into_iter().zip(&out.clouds) {
+        write_points(dir, &format!("{side}_points_c"), c.nodes)?;
+        write_points(dir, &format!("{side}_points_f"), c.fine)?;
+        write_rows(dir, &format!("{side}_feats_c"), c.nodes.len(), c.feats_c)?;
+        write_rows(dir, &format!("{side}_feats_f"), c.fine.len(), c.feats_f)?;
+        if let Some(s) = c.skeleton {
+            write_points(dir, &format!("{side}_skeleton_points"), s.points)?;
+            write_npy(
+                dir,
+                &format!("{side}_skeleton_radii"),
+                &[s.radii.len() as u64],
+                s.radii,
+            )?;
+        }
+    }
+    let p = out.coarse.len() as u64;
+    let idx = |v: &[u32]| v.iter().map(|&i| i64::from(i)).collect::<Vec<_>>();
+    write_npy(
+        dir,
+        "ref_node_corr_indices",
+        &[p],
+        &idx(out.coarse.ref_index),
+    )?;
+    write_npy(
+        dir,
+        "src_node_corr_indices",
+        &[p],
+        &idx(out.coarse.src_index),
+    )?;
+    write_npy(dir, "node_corr_scores", &[p], out.coarse.score)?;
+    let r = &out.correspondences;
+    write_points(dir, "ref_corr_points", r.ref_points)?;
+    write_points(dir, "src_corr_points", r.src_points)?;
+    write_npy(dir, "corr_scores", &[r.scores.len() as u64], r.scores)?;
+    let t: &[f32] = bytemuck::cast_slice(&out.transform);
+    write_npy(dir, "estimated_transform", &[4, 4], t)?;
+    println!("dump: {}", dir.display());
+    Ok(())
+}

@@ -1,0 +1,266 @@
+//! `speal register` on the 3DMatch golden pair: the JSON transform equals the library's,
+//! every dump file has its shape, RRE/RTE are reported; and the failures (no `--model`, a
+//! missing cloud, a corrupted blob, a NaN coordinate) exit with their codes and messages.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use speal_core::tensor::DType;
+use speal_core::workspace::{Capacity, workspace_bytes};
+use speal_core::{Model, Options, Preset, register};
+use speal_exporter::blob::{AlignedBytes, blob_from_fn};
+use speal_exporter::cloud::read_cloud;
+use speal_exporter::import::read_safetensors;
+
+const CASE: &str = "/work/shared/golden/geotransformer_3dmatch_small";
+
+fn speal() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_speal"))
+}
+
+fn input(name: &str) -> PathBuf {
+    Path::new(CASE).join("input").join(name)
+}
+
+fn golden_blob() -> Vec<u8> {
+    let config = Preset::GeoTransformer3DMatchSmall.config();
+    let sd = read_safetensors(&Path::new(CASE).join("model.safetensors")).unwrap();
+    blob_from_fn(&config, DType::F32, |name, _| {
+        sd.get(name).unwrap().values.clone()
+    })
+    .unwrap()
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn npy_shape(path: &Path) -> (Vec<u64>, String) {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
+    (npy.shape().to_vec(), npy.dtype().descr())
+}
+
+fn npy_f32(path: &Path) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap();
+    npyz::NpyFile::new(&bytes[..]).unwrap().into_vec().unwrap()
+}
+
+#[test]
+fn register_golden_pair_matches_the_library() {
+    let dir = tempfile::tempdir().unwrap();
+    let model_path = dir.path().join("m.speal");
+    let blob = golden_blob();
+    std::fs::write(&model_path, &blob).unwrap();
+    let json = dir.path().join("out.json");
+    let dump = dir.path().join("d");
+    let out = speal()
+        .arg("register")
+        .arg("--model")
+        .arg(&model_path)
+        .arg(input("src.npy"))
+        .arg(input("ref.npy"))
+        .arg("--json")
+        .arg(&json)
+        .arg("--dump")
+        .arg(&dump)
+        .arg("--gt")
+        .arg(input("gt.npy"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert_eq!(out.status.code(), Some(0), "{stdout}{}", stderr(&out));
+    assert!(
+        stdout.contains("RRE:") && stdout.contains("RTE:"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("time: register"), "{stdout}");
+
+    // The same registration through the library.
+    let aligned = AlignedBytes::copy_from(&blob);
+    let model = Model::open(aligned.as_slice()).unwrap();
+    let src = read_cloud(&input("src.npy")).unwrap().points;
+    let r = read_cloud(&input("ref.npy")).unwrap().points;
+    let cap = Capacity::for_points(src.len().max(r.len()) as u32);
+    let mut arena = vec![0u64; workspace_bytes(model.config(), &cap).div_ceil(8)];
+    let want = register(
+        &model,
+        &cap,
+        bytemuck::cast_slice_mut(&mut arena),
+        &src,
+        &r,
+        Options::default(),
+    )
+    .unwrap();
+
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let t: [[f32; 4]; 4] = serde_json::from_value(doc["transform"].clone()).unwrap();
+    assert_eq!(t, want.transform);
+    assert_eq!(doc["inliers"].as_u64(), Some(u64::from(want.inliers)));
+    let c = &doc["correspondences"];
+    assert_eq!(
+        c["dense"].as_u64(),
+        Some(want.correspondences.scores.len() as u64)
+    );
+    assert_eq!(c["coarse"].as_u64(), Some(want.coarse.len() as u64));
+    let skel = (0..want.coarse.len())
+        .filter(|&p| want.coarse.kind(p) == speal_core::matching::CorrKind::Skeleton)
+        .count();
+    assert_eq!(c["coarse_skeleton"].as_u64(), Some(skel as u64));
+    assert!(doc["time"]["register_s"].as_f64().unwrap() > 0.0);
+    let rre = doc["rre_deg"].as_f64().unwrap();
+    let rte = doc["rte_m"].as_f64().unwrap();
+    assert!((0.0..=180.0).contains(&rre) && rte >= 0.0, "{rre} {rte}");
+
+    // RRE/RTE against the ground truth, recomputed here.
+    let bytes = std::fs::read(input("gt.npy")).unwrap();
+    let gt: Vec<f64> = npyz::NpyFile::new(&bytes[..]).unwrap().into_vec().unwrap();
+    let tr: f64 = (0..3)
+        .flat_map(|i| (0..3).map(move |k| (i, k)))
+        .map(|(i, k)| gt[k * 4 + i] * f64::from(want.transform[k][i]))
+        .sum();
+    let want_rre = ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+    let want_rte = (0..3)
+        .map(|i| (f64::from(want.transform[i][3]) - gt[i * 4 + 3]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!((rre - want_rre).abs() < 1e-9, "{rre} vs {want_rre}");
+    assert!((rte - want_rte).abs() < 1e-9, "{rte} vs {want_rte}");
+
+    // Dumps.
+    let [cr, cs] = want.clouds;
+    let width_c = cr.feats_c.len() / cr.nodes.len();
+    let width_f = cr.feats_f.len() / cr.fine.len();
+    let p = want.coarse.len() as u64;
+    let n = want.correspondences.scores.len() as u64;
+    let f4 = "'<f4'";
+    let i8 = "'<i8'";
+    let expect: [(&str, Vec<u64>, &str); 15] = [
+        ("ref_points_c", vec![cr.nodes.len() as u64, 3], f4),
+        ("src_points_c", vec![cs.nodes.len() as u64, 3], f4),
+        ("ref_points_f", vec![cr.fine.len() as u64, 3], f4),
+        ("src_points_f", vec![cs.fine.len() as u64, 3], f4),
+        (
+            "ref_feats_c",
+            vec![cr.nodes.len() as u64, width_c as u64],
+            f4,
+        ),
+        (
+            "src_feats_c",
+            vec![cs.nodes.len() as u64, width_c as u64],
+            f4,
+        ),
+        (
+            "ref_feats_f",
+            vec![cr.fine.len() as u64, width_f as u64],
+            f4,
+        ),
+        (
+            "src_feats_f",
+            vec![cs.fine.len() as u64, width_f as u64],
+            f4,
+        ),
+        ("ref_node_corr_indices", vec![p], i8),
+        ("src_node_corr_indices", vec![p], i8),
+        ("node_corr_scores", vec![p], f4),
+        ("ref_corr_points", vec![n, 3], f4),
+        ("src_corr_points", vec![n, 3], f4),
+        ("corr_scores", vec![n], f4),
+        ("estimated_transform", vec![4, 4], f4),
+    ];
+    for (name, shape, dtype) in &expect {
+        let (s, d) = npy_shape(&dump.join(format!("{name}.npy")));
+        assert_eq!(&s, shape, "{name}");
+        assert_eq!(d, *dtype, "{name}");
+    }
+    assert!(!dump.join("ref_skeleton_points.npy").exists());
+    let t_dump = npy_f32(&dump.join("estimated_transform.npy"));
+    assert_eq!(t_dump, want.transform.as_flattened());
+    assert_eq!(npy_f32(&dump.join("ref_feats_c.npy")), cr.feats_c);
+    assert_eq!(
+        npy_f32(&dump.join("corr_scores.npy")),
+        want.correspondences.scores
+    );
+    let bytes = std::fs::read(dump.join("src_node_corr_indices.npy")).unwrap();
+    let idx: Vec<i64> = npyz::NpyFile::new(&bytes[..]).unwrap().into_vec().unwrap();
+    let want_idx: Vec<i64> = want
+        .coarse
+        .src_index
+        .iter()
+        .map(|&i| i64::from(i))
+        .collect();
+    assert_eq!(idx, want_idx);
+}
+
+#[test]
+fn register_without_model_says_there_is_no_default_yet() {
+    let out = speal()
+        .arg("register")
+        .arg(input("src.npy"))
+        .arg(input("ref.npy"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(3));
+    let err = stderr(&out);
+    assert!(
+        err.contains("no default model") && err.contains("--model"),
+        "{err}"
+    );
+}
+
+#[test]
+fn register_failures_name_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let model_path = dir.path().join("m.speal");
+    let mut blob = golden_blob();
+    std::fs::write(&model_path, &blob).unwrap();
+    let run = |model: &Path, src: &Path, r: &Path| {
+        speal()
+            .arg("register")
+            .arg("--model")
+            .arg(model)
+            .arg(src)
+            .arg(r)
+            .output()
+            .unwrap()
+    };
+
+    let missing = dir.path().join("missing_src.ply");
+    let out = run(&model_path, &missing, &input("ref.npy"));
+    assert_eq!(out.status.code(), Some(1));
+    let err = stderr(&out);
+    assert!(err.contains("missing_src.ply"), "{err}");
+
+    let bad = dir.path().join("bad.speal");
+    let n = blob.len();
+    blob[n - 5] ^= 0x10;
+    std::fs::write(&bad, &blob).unwrap();
+    let out = run(&bad, &input("src.npy"), &input("ref.npy"));
+    assert_eq!(out.status.code(), Some(1));
+    let err = stderr(&out);
+    assert!(
+        err.contains("bad.speal") && err.contains("CRC-32 mismatch"),
+        "{err}"
+    );
+
+    let nan = dir.path().join("nan.xyz");
+    let mut text = String::new();
+    for i in 0..200 {
+        let x = i as f32 * 0.05;
+        text.push_str(&format!("{x} {} {}\n", (x * 3.0).sin(), (x * 2.0).cos()));
+    }
+    text.push_str("nan 0 0\n");
+    std::fs::write(&nan, text).unwrap();
+    let out = run(&model_path, &nan, &input("ref.npy"));
+    assert_eq!(out.status.code(), Some(1));
+    let err = stderr(&out);
+    assert!(err.contains("nan.xyz") && err.contains("NaN"), "{err}");
+
+    let tiny = dir.path().join("tiny.xyz");
+    std::fs::write(&tiny, "0 0 0\n1 0 0\n0 1 0\n").unwrap();
+    let out = run(&model_path, &tiny, &input("ref.npy"));
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    let err = stderr(&out);
+    assert!(err.contains("tiny.xyz"), "{err}");
+}

@@ -1,0 +1,170 @@
+//! End to end: `speal_core::register` from raw clouds.
+//!
+//! * Golden: the official node correspondences are recovered as a set (nodes matched by
+//!   coordinates, since grid subsampling orders voxels differently), ≥ 95 %.
+//! * Translated copy: a real 3DMatch fragment against itself shifted by a multiple of the
+//!   coarsest voxel size, random weights (the official initialisation of the 3DMatch golden
+//!   case), with the skeleton branch off and on: the transform recovers the shift within 5 mm
+//!   and 0.2°.
+
+use speal_core::input::Point;
+use speal_core::tensor::DType;
+use speal_core::workspace::{Capacity, workspace_bytes};
+use speal_core::{Model, ModelConfig, Options, Preset, register};
+use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
+use speal_exporter::import::read_safetensors;
+use speal_host_tests::golden::Golden;
+use speal_host_tests::{golden_blob, golden_config, shared_dir};
+
+fn points(flat: &[f32]) -> Vec<Point> {
+    flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+}
+
+fn arena_for(config: &ModelConfig, cap: &Capacity) -> Vec<u64> {
+    vec![0u64; workspace_bytes(config, cap) / 8 + 1]
+}
+
+/// Index of the golden node at (bitwise or nearly) the same position as `p`.
+fn golden_node(nodes: &[Point], p: &Point) -> Option<usize> {
+    nodes
+        .iter()
+        .position(|q| (0..3).all(|a| (q[a] - p[a]).abs() <= 1e-5 * p[a].abs().max(1.0)))
+}
+
+#[test]
+fn golden_node_correspondences_from_raw_input() {
+    for case in ["geotransformer_kitti_small", "geotransformer_3dmatch_small"] {
+        let config = golden_config(case);
+        let blob = golden_blob(case);
+        let model = Model::open(blob.as_slice()).unwrap();
+        let g = Golden::case(case);
+        let inputs = g.npz("inputs");
+        let r = points(inputs.get("ref_points_raw").f32());
+        let s = points(inputs.get("src_points_raw").f32());
+        let cap = Capacity::for_points(r.len().max(s.len()) as u32);
+        let mut arena = arena_for(&config, &cap);
+        let out = register(
+            &model,
+            &cap,
+            bytemuck::cast_slice_mut(&mut arena),
+            &s,
+            &r,
+            Options::default(),
+        )
+        .unwrap();
+        let last = config.num_stages() - 1;
+        let nodes = points(inputs.get(&format!("points_{last}")).f32());
+        let n_ref = inputs.get(&format!("lengths_{last}")).i64()[0] as usize;
+        let (g_ref, g_src) = nodes.split_at(n_ref);
+        let coarse = g.npz("coarse");
+        let want: Vec<(i64, i64)> = coarse
+            .get("ref_node_corr_indices")
+            .i64()
+            .iter()
+            .zip(coarse.get("src_node_corr_indices").i64())
+            .map(|(&a, &b)| (a, b))
+            .collect();
+        let [cr, cs] = out.clouds;
+        let got: Vec<(i64, i64)> = (0..out.coarse.len())
+            .map(|p| {
+                let c = out.coarse.get(p).unwrap();
+                let a =
+                    golden_node(g_ref, &cr.nodes[c.ref_index as usize]).map_or(-1, |x| x as i64);
+                let b =
+                    golden_node(g_src, &cs.nodes[c.src_index as usize]).map_or(-1, |x| x as i64);
+                (a, b)
+            })
+            .collect();
+        assert_eq!(got.len(), want.len(), "{case}: correspondence count");
+        let agree = got.iter().filter(|p| want.contains(p)).count();
+        println!(
+            "{case}: {agree}/{} node correspondences as a set; {} dense correspondences, {} inliers",
+            want.len(),
+            out.correspondences.scores.len(),
+            out.inliers
+        );
+        assert!(
+            agree * 100 >= want.len() * 95,
+            "{case}: only {agree}/{} node correspondences agree",
+            want.len()
+        );
+    }
+}
+
+/// The official random initialisation of the 3DMatch golden case (KPConv kernel points
+/// included, which plain random numbers would put outside every kernel radius), and for the
+/// tensors it lacks (the skeleton branch) [`SplitMix64::scaled_values`].
+fn random_blob(config: &ModelConfig, seed: u64) -> AlignedBytes {
+    let g = Golden::case("geotransformer_3dmatch_small");
+    let sd = read_safetensors(&g.dir.join("model.safetensors")).unwrap();
+    let mut rng = SplitMix64(seed);
+    let bytes = blob_from_fn(config, DType::F32, |name, shape| match sd.get(name) {
+        Some(t) => t.values.clone(),
+        None => rng.scaled_values(name, shape),
+    })
+    .unwrap();
+    AlignedBytes::copy_from(&bytes)
+}
+
+fn translated_copy(config: ModelConfig, name: &str) {
+    let path =
+        shared_dir().join("data/3dmatch/fragments_2p5cm/7-scenes-redkitchen/cloud_bin_0.npy");
+    let r = speal_exporter::cloud::read_cloud(&path).unwrap().points;
+    let v = config.backbone.init_voxel_size * (1u32 << (config.num_stages() - 1)) as f32;
+    let shift = [2.0 * v, -v, 3.0 * v];
+    let s: Vec<Point> = r
+        .iter()
+        .map(|p| [p[0] - shift[0], p[1] - shift[1], p[2] - shift[2]])
+        .collect();
+    let blob = random_blob(&config, 5);
+    let model = Model::open(blob.as_slice()).unwrap();
+    let cap = Capacity::for_points(r.len() as u32);
+    let mut arena = arena_for(&config, &cap);
+    let out = register(
+        &model,
+        &cap,
+        bytemuck::cast_slice_mut(&mut arena),
+        &s,
+        &r,
+        Options::default(),
+    )
+    .unwrap();
+    let t = out.transform;
+    let te: Vec<f32> = (0..3).map(|a| t[a][3] - shift[a]).collect();
+    let rte = (te[0] * te[0] + te[1] * te[1] + te[2] * te[2]).sqrt();
+    let trace = t[0][0] + t[1][1] + t[2][2];
+    let rre = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+    println!(
+        "{name}: RTE {:.2} mm, RRE {rre:.4}°, {} correspondences, {} inliers, {} skeleton entries",
+        rte * 1e3,
+        out.correspondences.scores.len(),
+        out.inliers,
+        out.coarse.len() - out.coarse.num_superpoint
+    );
+    assert!(rte < 5e-3, "{name}: translation error {rte} m");
+    assert!(rre < 0.2, "{name}: rotation error {rre}°");
+}
+
+#[test]
+fn translated_copy_recovers_the_shift() {
+    translated_copy(
+        Preset::GeoTransformer3DMatchSmall.config(),
+        "geotransformer-3dmatch-small",
+    );
+}
+
+#[test]
+fn translated_copy_recovers_the_shift_with_skeletons() {
+    let mut c = Preset::GeoTransformer3DMatchSmall.config();
+    let v = c.backbone.init_voxel_size * (1u32 << (c.num_stages() - 1)) as f32;
+    c.skeleton.num_skeleton = 16;
+    c.skeleton.k_s = 3;
+    c.skeleton.sigma_d = c.transformer.sigma_d;
+    c.skeleton.sigma_a = c.transformer.sigma_a;
+    c.skeleton.mlp_hidden = [32, 16];
+    c.skeleton.num_correspondences = 16;
+    c.skeleton.num_kept = 8;
+    c.skeleton.spectral_tau = v;
+    c.validate().unwrap();
+    translated_copy(c, "3dmatch-small with 16 skeleton points");
+}
