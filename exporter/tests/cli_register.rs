@@ -12,19 +12,22 @@ use speal_exporter::blob::{AlignedBytes, blob_from_fn};
 use speal_exporter::cloud::read_cloud;
 use speal_exporter::import::read_safetensors;
 
-const CASE: &str = "/work/shared/golden/geotransformer_3dmatch_small";
+/// The 3DMatch golden case in `../shared` beside the workspace.
+fn case_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden/geotransformer_3dmatch_small")
+}
 
 fn speal() -> Command {
     Command::new(env!("CARGO_BIN_EXE_speal"))
 }
 
 fn input(name: &str) -> PathBuf {
-    Path::new(CASE).join("input").join(name)
+    case_dir().join("input").join(name)
 }
 
 fn golden_blob() -> Vec<u8> {
     let config = Preset::GeoTransformer3DMatchSmall.config();
-    let sd = read_safetensors(&Path::new(CASE).join("model.safetensors")).unwrap();
+    let sd = read_safetensors(&case_dir().join("model.safetensors")).unwrap();
     blob_from_fn(&config, DType::F32, |name, _| {
         sd.get(name).unwrap().values.clone()
     })
