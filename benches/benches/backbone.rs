@@ -55,9 +55,9 @@ fn bench(c: &mut Criterion) {
     for (i, &n) in counts.iter().enumerate().skip(1) {
         cap.level_points[i] = n;
     }
-    let total = workspace_bytes(&config, &cap);
     let bb_bytes = backbone::plan::bytes(&config, &cap);
-    let pyr_bytes = total - bb_bytes;
+    let pyr_bytes = pyramid::build::bytes(&config, &cap);
+    let total = pyr_bytes + bb_bytes;
     let mut arena = vec![0u64; total / 8 + 1];
 
     let mut g = c.benchmark_group("kitti_bench");

@@ -1,6 +1,7 @@
 //! End-to-end registration (spec §1): pyramid → backbone → SEM → transformer → matching →
 //! registration, every stage in the one caller arena, in the order of
-//! [`crate::workspace::region`].
+//! [`crate::workspace::region`]: the kept regions first, then the pyramid's tables and the
+//! backbone in a [`Carver::scope`] whose bytes the head stages take again.
 
 use crate::backbone;
 use crate::error::{Error, Result};
@@ -83,17 +84,38 @@ pub fn register<'w>(
     }
     let mut carver = Carver::new(arena)?;
     let carver = &mut carver;
-    let pyr = pyramid::build::build(config, cap, carver, ref_points, src)?;
-    let out = backbone::forward(config, cap, &weights.backbone, &pyr, carver, |_, _, _| {})?;
-    let last = config.num_stages() - 1;
-    let split = |level: usize, feats: &'w [f32], width: usize| {
-        let lv = pyr.levels[level];
-        let (pr, ps) = lv.points.split_at(lv.n_ref);
-        let (fr, fs) = feats.split_at(lv.n_ref * width);
-        ([pr, ps], [fr, fs])
+    // Phase::Kept: the pyramid's points and the backbone's outputs.
+    let points = pyramid::build::carve_points(config, cap, carver)?;
+    let outputs = backbone::carve_outputs(config, cap, carver)?;
+    // Phase::Backbone: tables and working buffers in a scope the head then reuses.
+    let (levels, out) = {
+        let mut scratch = carver.scope();
+        let built = pyramid::build::build_into(config, cap, points, &mut scratch, ref_points, src)?;
+        let out = backbone::forward_into(
+            config,
+            cap,
+            &weights.backbone,
+            &built.view,
+            outputs,
+            &mut scratch,
+            |_, _, _| {},
+        )?;
+        (built.levels, out)
     };
-    let (nodes, feats_c) = split(last, out.feats_c, config.coarse_channels());
-    let (fine, feats_f) = split(1, out.feats_f, config.backbone.output_dim as usize);
+    let last = config.num_stages() - 1;
+    let split = |level: usize, feats: &'w [f32], width: usize| -> Result<_> {
+        let lv = levels.get(level).ok_or(Error::Internal)?;
+        let (pr, ps) = lv
+            .points
+            .split_at_checked(lv.n_ref)
+            .ok_or(Error::Internal)?;
+        let (fr, fs) = feats
+            .split_at_checked(lv.n_ref * width)
+            .ok_or(Error::Internal)?;
+        Ok(([pr, ps], [fr, fs]))
+    };
+    let (nodes, feats_c) = split(last, out.feats_c, config.coarse_channels())?;
+    let (fine, feats_f) = split(1, out.feats_f, config.backbone.output_dim as usize)?;
     let clouds = [0, 1].map(|c| CloudInput {
         points: nodes[c],
         feats: feats_c[c],

@@ -4,7 +4,8 @@
 //! whose exact size, [`workspace_bytes`], is a `const fn` of the model configuration and a
 //! [`Capacity`]. The arena is carved into 64-byte aligned regions in a fixed order
 //! ([`region`]); the same function lists them for the size query and for the engine, so the two
-//! cannot drift apart.
+//! cannot drift apart. Each region has a [`Phase`]: the backbone's working memory and the head's
+//! lie over each other ([`Carver::scope`]).
 //!
 //! Why a caller arena rather than const-generic buffers: the layout (stage count, widths,
 //! neighbour limits) is read from the blob at run time, so buffer sizes are not known to the
@@ -138,6 +139,21 @@ impl Capacity {
     }
 }
 
+/// When a region is live. `register` runs the backbone and the head (SEM, transformer,
+/// matching, registration) one after the other, so their working memory shares the bytes after
+/// the [`Phase::Kept`] regions: the arena is `kept + max(backbone, head)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Phase {
+    /// Live for the whole call: the pyramid's points and the backbone's two outputs.
+    #[default]
+    Kept,
+    /// The pyramid's neighbour tables and scratch and the backbone's working buffers: dead once
+    /// the backbone has returned.
+    Backbone,
+    /// The SEM, transformer, matching and registration regions, laid over the backbone phase.
+    Head,
+}
+
 /// One region of the arena.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Region {
@@ -147,28 +163,45 @@ pub struct Region {
     pub level: Option<u8>,
     /// Size in bytes (before alignment padding).
     pub bytes: usize,
+    /// When the region is live (set by [`region`]; stage plans leave the default).
+    pub phase: Phase,
+}
+
+impl Region {
+    /// A region of the default phase.
+    pub const fn new(name: &'static str, level: Option<u8>, bytes: usize) -> Region {
+        Region {
+            name,
+            level,
+            bytes,
+            phase: Phase::Kept,
+        }
+    }
+
+    /// The same region in `phase`.
+    pub const fn in_phase(mut self, phase: Phase) -> Region {
+        self.phase = phase;
+        self
+    }
+
+    /// Size padded to [`REGION_ALIGN`].
+    pub const fn padded(&self) -> usize {
+        self.bytes.div_ceil(REGION_ALIGN) * REGION_ALIGN
+    }
 }
 
 /// The `i`-th entry of a stage plan's `(name, bytes)` list as a level-less [`Region`], or
 /// `None` past the end: the shape every stage's `plan::region` returns.
 pub const fn listed(list: &[(&'static str, usize)], i: usize) -> Option<Region> {
     if i < list.len() {
-        Some(Region {
-            name: list[i].0,
-            level: None,
-            bytes: list[i].1,
-        })
+        Some(Region::new(list[i].0, None, list[i].1))
     } else {
         None
     }
 }
 
 const fn r(name: &'static str, level: usize, bytes: usize) -> Region {
-    Region {
-        name,
-        level: Some(level as u8),
-        bytes,
-    }
+    Region::new(name, Some(level as u8), bytes)
 }
 
 /// Stacked rows (ref + src) at level `s`.
@@ -179,23 +212,45 @@ const fn rows(cap: &Capacity, s: usize) -> usize {
 const F32: usize = 4;
 const IDX: usize = core::mem::size_of::<Index>();
 
-/// The `i`-th region of the workspace for (`config`, `cap`), or `None` past the last.
+/// Bytes of all regions a stage plan lists, each padded to [`REGION_ALIGN`] (`const`: function
+/// pointers cannot be called there, so each plan expands this).
+macro_rules! plan_bytes {
+    ($plan:path, $config:expr, $cap:expr) => {{
+        let a = $crate::workspace::REGION_ALIGN;
+        let mut total = 0;
+        let mut i = 0;
+        while let Some(reg) = $plan($config, $cap, i) {
+            total += reg.bytes.div_ceil(a) * a;
+            i += 1;
+        }
+        total
+    }};
+}
+pub(crate) use plan_bytes;
+
+/// Number of regions a stage plan lists (`const`: function pointers cannot be called there).
+macro_rules! region_count {
+    ($plan:path, $config:expr, $cap:expr) => {{
+        let mut n = 0;
+        while $plan($config, $cap, n).is_some() {
+            n += 1;
+        }
+        n
+    }};
+}
+
+/// The `i`-th region of the pyramid alone (what [`crate::pyramid::build`] takes, in its
+/// order), or `None` past the last.
 ///
 /// Order: stacked input; per level ≥ 1 the stacked points; per level the neighbour tables
 /// (facts §1.4: `neighbors[s]`, `subsampling[s]`, `upsampling[s]` for s ≥ 1; `upsampling[0]`
 /// is never used by the backbone and is not built); the pyramid scratch (sort entries, sorted
-/// points and the candidate buffer of one cloud, see [`crate::pyramid::radius`]); then the
-/// backbone's, SEM's and transformer's regions ([`crate::backbone::plan::region`],
-/// [`crate::skeleton::plan::region`], [`crate::transformer::plan::region`]).
-pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
+/// points and the candidate buffer of one cloud, see [`crate::pyramid::radius`]).
+pub const fn pyramid_region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
     let l = config.num_stages();
     let mut i = i;
     if i == 0 {
-        return Some(Region {
-            name: "input.points",
-            level: Some(0),
-            bytes: rows(cap, 0) * 3 * F32,
-        });
+        return Some(r("input.points", 0, rows(cap, 0) * 3 * F32));
     }
     i -= 1;
     if i < l - 1 {
@@ -239,51 +294,59 @@ pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Re
         1 => ("pyramid.scratch.queries", n * 8),
         2 => ("pyramid.scratch.points", n * 3 * F32),
         3 => ("pyramid.scratch.candidates", 2 * max_limit(config) * 8),
-        _ => return stage_region(config, cap, i - 4),
+        _ => return None,
     };
-    Some(Region {
-        name: scratch.0,
-        level: None,
-        bytes: scratch.1,
-    })
+    Some(Region::new(scratch.0, None, scratch.1))
 }
 
-/// Bytes of all regions a stage plan lists, each padded to [`REGION_ALIGN`] (`const`: function
-/// pointers cannot be called there, so each plan expands this).
-macro_rules! plan_bytes {
-    ($plan:path, $config:expr, $cap:expr) => {{
-        let a = $crate::workspace::REGION_ALIGN;
-        let mut total = 0;
-        let mut i = 0;
-        while let Some(reg) = $plan($config, $cap, i) {
-            total += reg.bytes.div_ceil(a) * a;
-            i += 1;
-        }
-        total
-    }};
-}
-pub(crate) use plan_bytes;
-
-/// Number of regions a stage plan lists (`const`: function pointers cannot be called there).
-macro_rules! region_count {
-    ($plan:path, $config:expr, $cap:expr) => {{
-        let mut n = 0;
-        while $plan($config, $cap, n).is_some() {
-            n += 1;
-        }
-        n
-    }};
-}
-
-/// Region `i` of the stages after the pyramid, in pipeline order: backbone, skeleton,
-/// transformer, matching, registration.
-const fn stage_region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
-    let mut i = i;
-    let n = region_count!(crate::backbone::plan::region, config, cap);
+/// The `i`-th region of the workspace of [`crate::register`] for (`config`, `cap`), or `None`
+/// past the last.
+///
+/// Order: the [`Phase::Kept`] regions (the input and the pyramid's points, the backbone's fine
+/// and coarse outputs, [`crate::backbone::plan::output_region`]); the [`Phase::Backbone`]
+/// regions (the pyramid's tables and scratch, [`pyramid_region`], then the backbone's working
+/// buffers, [`crate::backbone::plan::region`]); the [`Phase::Head`] regions of the SEM,
+/// transformer, matching and registration ([`crate::skeleton::plan::region`],
+/// [`crate::transformer::plan::region`], [`crate::matching::plan::region`],
+/// [`crate::registration::plan::region`]).
+pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
+    let l = config.num_stages();
+    let points = l; // input.points and pyramid.points of levels 1..L
+    if i < points {
+        return pyramid_region(config, cap, i);
+    }
+    let mut i = i - points;
+    let n = region_count!(crate::backbone::plan::output_region, config, cap);
     if i < n {
-        return crate::backbone::plan::region(config, cap, i);
+        return crate::backbone::plan::output_region(config, cap, i);
     }
     i -= n;
+    let n = region_count!(pyramid_region, config, cap) - points;
+    if i < n {
+        return match pyramid_region(config, cap, points + i) {
+            Some(reg) => Some(reg.in_phase(Phase::Backbone)),
+            None => None,
+        };
+    }
+    i -= n;
+    let n = region_count!(crate::backbone::plan::region, config, cap);
+    if i < n {
+        return match crate::backbone::plan::region(config, cap, i) {
+            Some(reg) => Some(reg.in_phase(Phase::Backbone)),
+            None => None,
+        };
+    }
+    i -= n;
+    match head_region(config, cap, i) {
+        Some(reg) => Some(reg.in_phase(Phase::Head)),
+        None => None,
+    }
+}
+
+/// Region `i` of the stages after the backbone, in pipeline order: skeleton, transformer,
+/// matching, registration.
+const fn head_region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
+    let mut i = i;
     let n = region_count!(crate::skeleton::plan::region, config, cap);
     if i < n {
         return crate::skeleton::plan::region(config, cap, i);
@@ -315,25 +378,41 @@ const fn max_limit(config: &ModelConfig) -> usize {
     m
 }
 
-/// Exact arena bytes for (`config`, `cap`): the regions of [`region`], each padded to
-/// [`REGION_ALIGN`].
-pub const fn workspace_bytes(config: &ModelConfig, cap: &Capacity) -> usize {
-    let mut total = 0usize;
+/// Padded bytes of the regions of each phase: `[kept, backbone, head]`.
+pub const fn phase_bytes(config: &ModelConfig, cap: &Capacity) -> [usize; 3] {
+    let mut total = [0usize; 3];
     let mut i = 0;
     while let Some(reg) = region(config, cap, i) {
-        total += reg.bytes.div_ceil(REGION_ALIGN) * REGION_ALIGN;
+        total[reg.phase as usize] += reg.padded();
         i += 1;
     }
     total
 }
 
-/// Byte offset of region `i` in the arena (its start is [`REGION_ALIGN`]-aligned).
+/// Exact arena bytes for (`config`, `cap`): the [`Phase::Kept`] regions, then the larger of the
+/// two phases laid over each other, each region padded to [`REGION_ALIGN`].
+pub const fn workspace_bytes(config: &ModelConfig, cap: &Capacity) -> usize {
+    let [kept, backbone, head] = phase_bytes(config, cap);
+    kept + if backbone > head { backbone } else { head }
+}
+
+/// Byte offset of region `i` in the arena (its start is [`REGION_ALIGN`]-aligned): the kept
+/// regions come first, and each later phase starts where they end.
 pub const fn region_offset(config: &ModelConfig, cap: &Capacity, i: usize) -> usize {
+    let phase = match region(config, cap, i) {
+        Some(reg) => reg.phase as usize,
+        None => return workspace_bytes(config, cap),
+    };
     let mut off = 0usize;
     let mut j = 0;
     while j < i {
         match region(config, cap, j) {
-            Some(reg) => off += reg.bytes.div_ceil(REGION_ALIGN) * REGION_ALIGN,
+            Some(reg) => {
+                let p = reg.phase as usize;
+                if p == Phase::Kept as usize || p == phase {
+                    off += reg.padded();
+                }
+            }
             None => break,
         }
         j += 1;
@@ -446,6 +525,16 @@ impl<'w> Carver<'w> {
             rest: arena,
             offset: 0,
         })
+    }
+
+    /// A carver over the rest of this one's arena, for regions that die before this carver
+    /// hands out more: what it hands out borrows `self`, so once it is dropped the same bytes
+    /// are handed out again (the overlaid phases of [`Phase`]).
+    pub fn scope(&mut self) -> Carver<'_> {
+        Carver {
+            rest: &mut *self.rest,
+            offset: self.offset,
+        }
     }
 
     /// Bytes handed out so far, padding included.

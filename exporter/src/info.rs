@@ -116,10 +116,22 @@ impl ModelInfo {
                 .map(|l| self.capacity.level(l))
                 .collect::<Vec<_>>()
         );
-        let _ = writeln!(s, "workspace bytes: {}", self.workspace_bytes);
+        let [kept, backbone, head] = workspace::phase_bytes(c, &self.capacity);
+        let _ = writeln!(
+            s,
+            "workspace bytes: {} (kept {kept} + max(backbone phase {backbone}, head phase {head}))",
+            self.workspace_bytes
+        );
         for r in workspace::regions(c, &self.capacity) {
             let level = r.level.map(|l| format!("[{l}]")).unwrap_or_default();
-            let _ = writeln!(s, "  {:<24} {:>12}", format!("{}{level}", r.name), r.bytes);
+            let phase = format!("{:?}", r.phase).to_lowercase();
+            let _ = writeln!(
+                s,
+                "  {:<8} {:<32} {:>12}",
+                phase,
+                format!("{}{level}", r.name),
+                r.bytes
+            );
         }
         let _ = writeln!(s, "configuration: {c:#?}");
         s

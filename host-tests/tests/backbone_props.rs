@@ -6,7 +6,7 @@
 use proptest::prelude::*;
 use speal_core::config::MAX_STAGES;
 use speal_core::tensor::DType;
-use speal_core::workspace::{Capacity, Carver, workspace_bytes};
+use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Model, ModelConfig, backbone, pyramid};
 use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::{StateDict, TensorData};
@@ -103,7 +103,8 @@ proptest! {
         let r = cloud(&mut rng, n_ref, 2.0);
         let s = cloud(&mut rng, n_src, 2.0);
         let cap = Capacity::for_points(500);
-        let mut arena = vec![0u64; workspace_bytes(&config, &cap) / 8 + 1];
+        let bytes = pyramid::build::bytes(&config, &cap) + backbone::plan::bytes(&config, &cap);
+        let mut arena = vec![0u64; bytes / 8 + 1];
         let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut arena);
         let mut carver = Carver::new(bytes).unwrap();
         let pyr = match pyramid::build::build(&config, &cap, &mut carver, &r, &s) {

@@ -18,7 +18,7 @@ use speal_core::input::Point;
 use speal_core::pyramid::grid::{VoxelFrame, voxelize};
 use speal_core::pyramid::radius::{RadiusScratch, radius_table};
 use speal_core::pyramid::{self, Level, PyramidView, Table};
-use speal_core::workspace::{Capacity, Carver, region_offset};
+use speal_core::workspace::{Capacity, Carver};
 use speal_host_tests::golden::{Golden, GoldenPyramid};
 use speal_host_tests::golden_config;
 
@@ -428,7 +428,7 @@ fn full_build_matches_the_golden_pyramid() {
         };
         let (ref_raw, src_raw) = (raw("ref_points_raw"), raw("src_points_raw"));
         let cap = Capacity::for_points(ref_raw.len().max(src_raw.len()) as u32);
-        let end = region_offset(&config, &cap, pyramid::build::region_count(&config));
+        let end = pyramid::build::bytes(&config, &cap);
         let (mut buf, off) = aligned(end);
         let arena = &mut buf[off..off + end];
         // The pyramid takes exactly its planned regions.

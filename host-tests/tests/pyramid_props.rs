@@ -12,7 +12,7 @@ use speal_core::input::Point;
 use speal_core::pyramid::grid::voxelize;
 use speal_core::pyramid::radius::{RadiusScratch, radius_table};
 use speal_core::pyramid::{self, Level, PyramidView};
-use speal_core::workspace::{Capacity, Carver, region_offset};
+use speal_core::workspace::{Capacity, Carver};
 
 // ---------------------------------------------------------------------------------------------
 // References
@@ -140,7 +140,7 @@ fn run_build(
     r: &[Point],
     s: &[Point],
 ) -> Result<Owned, Error> {
-    let end = region_offset(config, cap, pyramid::build::region_count(config));
+    let end = pyramid::build::bytes(config, cap);
     let (mut buf, off) = aligned(end);
     let mut carver = Carver::new(&mut buf[off..off + end]).unwrap();
     let view = pyramid::build(config, cap, &mut carver, r, s)?;
@@ -504,7 +504,7 @@ fn bad_inputs_give_typed_errors() {
         "{err:?}"
     );
     // An arena shorter than the plan.
-    let end = region_offset(&config, &cap, pyramid::build::region_count(&config));
+    let end = pyramid::build::bytes(&config, &cap);
     let (mut buf, off) = aligned(end);
     let mut carver = Carver::new(&mut buf[off..off + end - 64]).unwrap();
     assert!(matches!(

@@ -1,7 +1,7 @@
 //! Pins the exact workspace bytes of every preset, so any growth shows up as a diff here.
 
 use speal_core::error::{Error, Resource};
-use speal_core::workspace::{self, Capacity, Workspace, workspace_bytes};
+use speal_core::workspace::{self, Capacity, Phase, Workspace, workspace_bytes};
 use speal_core::{ModelConfig, Preset};
 
 const CAP: Capacity = Capacity::geometric(20_000, 2);
@@ -11,20 +11,27 @@ const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(),
 #[test]
 fn preset_workspace_bytes_are_pinned() {
     let pinned: &[(Preset, usize)] = &[
-        // Pyramid 32 081 024 + backbone 211 051 008 (checked by hand for this entry)
-        // + transformer 13 858 048 + matching 1 745 408 + registration 2 723 328.
-        (Preset::GeoTransformerKitti, 261_458_816),
-        (Preset::GeoTransformer3DMatch, 257_376_640),
-        // + SEM 4 139 968; transformer 18 951 744 with 64 skeleton tokens.
-        (Preset::SpealKitti, 270_694_464),
-        (Preset::GeoTransformerKittiSmall, 93_821_504),
-        (Preset::GeoTransformer3DMatchSmall, 81_240_640),
-        (Preset::SpealKittiSmall, 96_233_600),
+        // Kept 41 890 048 (points 930 000 + fine 20 480 000 + coarse 20 480 000, padded)
+        // + max(backbone phase 134 681 984, head phase 18 326 784): the pyramid's tables and
+        // the backbone's working buffers, and after them the transformer (13 858 048),
+        // matching (1 745 408) and registration (2 723 328) in the same bytes.
+        (Preset::GeoTransformerKitti, 176_572_032),
+        (Preset::GeoTransformer3DMatch, 143_266_176),
+        // The head phase grows to 27 562 432 (SEM and 64 skeleton tokens), still under the
+        // backbone phase.
+        (Preset::SpealKitti, 176_572_032),
+        (Preset::GeoTransformerKittiSmall, 68_443_776),
+        (Preset::GeoTransformer3DMatchSmall, 52_722_048),
+        (Preset::SpealKittiSmall, 68_443_776),
     ];
     for &(p, bytes) in pinned {
         assert_eq!(workspace_bytes(&p.config(), &CAP), bytes, "{}", p.name());
     }
-    assert_eq!(KITTI_BYTES, 261_458_816);
+    assert_eq!(KITTI_BYTES, 176_572_032);
+    assert_eq!(
+        workspace::phase_bytes(&ModelConfig::geotransformer_kitti(), &CAP),
+        [41_890_048, 134_681_984, 18_326_784]
+    );
     // A LiDAR-style capacity with per-level caps.
     let lidar = Capacity::for_points(20_000)
         .with_level(1, 8_000)
@@ -33,7 +40,7 @@ fn preset_workspace_bytes_are_pinned() {
         .with_level(4, 500);
     assert_eq!(
         workspace_bytes(&ModelConfig::geotransformer_kitti(), &lidar),
-        198_825_024
+        138_514_368
     );
 }
 
@@ -82,33 +89,75 @@ fn pyramid_regions_are_pinned() {
         // 2 × the largest limit (55) u64 candidates: 880 bytes, padded to 896.
         ("pyramid.scratch.candidates", 2 * 55 * 8),
     ]);
-    let got: Vec<_> = workspace::regions(&c, &CAP)
-        .take(speal_core::pyramid::build::region_count(&c))
+    let got: Vec<_> = (0..)
+        .map_while(|i| workspace::pyramid_region(&c, &CAP, i))
         .map(|r| (r.name, r.bytes))
         .collect();
     assert_eq!(got, want);
-    let end = workspace::region_offset(&c, &CAP, want.len());
+    assert_eq!(got.len(), speal_core::pyramid::build::region_count(&c));
+    let end = speal_core::pyramid::build::bytes(&c, &CAP);
     let sum: usize = want.iter().map(|w| w.1.next_multiple_of(64)).sum();
     assert_eq!(end, sum);
+    // In the register workspace the points are kept for the whole call and the tables and
+    // scratch die with the backbone.
+    let listed: Vec<_> = workspace::regions(&c, &CAP)
+        .filter(|r| r.name.starts_with("input.") || r.name.starts_with("pyramid."))
+        .map(|r| (r.name, r.bytes, r.phase))
+        .collect();
+    assert_eq!(listed.len(), want.len());
+    for (i, (got, want)) in listed.iter().zip(&want).enumerate() {
+        assert_eq!((got.0, got.1), *want);
+        let phase = if i < 5 { Phase::Kept } else { Phase::Backbone };
+        assert_eq!(got.2, phase, "{}", got.0);
+    }
     // Scratch: 160 000 + 160 000 + 240 000 + 896 = 560 896 bytes; 97 040 896 in all.
     assert_eq!(sum, 97_040_896);
 }
 
+/// The kept regions tile the front of the arena; the backbone and head phases each tile the
+/// rest from the same start (they are laid over each other); the larger one ends the arena.
 #[test]
 fn regions_tile_the_workspace_exactly() {
     for p in Preset::ALL {
         let c = p.config();
-        let mut end = 0;
+        let mut ends = [0usize; 3];
+        let mut seen = [false; 3];
+        let mut last_phase = Phase::Kept;
         for (i, r) in workspace::regions(&c, &CAP).enumerate() {
             let off = workspace::region_offset(&c, &CAP, i);
             assert_eq!(off % workspace::REGION_ALIGN, 0);
-            assert!(off >= end);
-            end = off + r.bytes;
+            let k = r.phase as usize;
+            // Phases are listed in order, each once.
+            assert!(r.phase as usize >= last_phase as usize, "{}", r.name);
+            last_phase = r.phase;
+            if !seen[k] && k > 0 {
+                assert_eq!(
+                    off,
+                    ends[0].next_multiple_of(64),
+                    "{}: {}",
+                    p.name(),
+                    r.name
+                );
+            } else if seen[k] {
+                assert_eq!(
+                    off,
+                    ends[k].next_multiple_of(64),
+                    "{}: {}",
+                    p.name(),
+                    r.name
+                );
+            } else {
+                assert_eq!(off, 0);
+            }
+            seen[k] = true;
+            ends[k] = off + r.bytes;
         }
-        assert_eq!(
-            end.next_multiple_of(workspace::REGION_ALIGN),
-            workspace_bytes(&c, &CAP)
-        );
+        assert!(seen.iter().all(|&s| s), "{}", p.name());
+        let [kept, backbone, head] = workspace::phase_bytes(&c, &CAP);
+        assert_eq!(ends[0].next_multiple_of(64), kept);
+        assert_eq!(ends[1].next_multiple_of(64), kept + backbone);
+        assert_eq!(ends[2].next_multiple_of(64), kept + head);
+        assert_eq!(kept + backbone.max(head), workspace_bytes(&c, &CAP));
     }
 }
 

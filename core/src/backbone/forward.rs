@@ -66,14 +66,54 @@ fn table_fits(t: &Table<'_>, queries: usize, supports: usize) -> Result<()> {
     ok.then_some(()).ok_or(Error::Internal)
 }
 
+/// The backbone's two output regions ([`plan::output_region`]), still writable.
+#[derive(Debug)]
+pub struct OutputRegions<'w> {
+    fine: &'w mut [f32],
+    coarse: &'w mut [f32],
+}
+
+/// Takes the two output regions, in the order of [`plan::output_region`].
+pub fn carve_outputs<'w>(
+    config: &ModelConfig,
+    cap: &Capacity,
+    carver: &mut Carver<'w>,
+) -> Result<OutputRegions<'w>> {
+    let elems = |i: usize| {
+        plan::output_region(config, cap, i)
+            .map(|r| r.bytes / 4)
+            .ok_or(Error::Internal)
+    };
+    Ok(OutputRegions {
+        fine: carver.take(elems(0)?)?,
+        coarse: carver.take(elems(1)?)?,
+    })
+}
+
 /// Runs the backbone on `pyr` with all-ones input features; `observe` sees every block output
-/// (`Scope::Encoder`/`Scope::Decoder`, rows × width).
+/// (`Scope::Encoder`/`Scope::Decoder`, rows × width). [`carve_outputs`] then [`forward_into`]
+/// with the same carver.
 pub fn forward<'w>(
     config: &ModelConfig,
     cap: &Capacity,
     weights: &BackboneWeights<'_>,
     pyr: &PyramidView<'_>,
     carver: &mut Carver<'w>,
+    observe: impl FnMut(Scope, &[f32], usize),
+) -> Result<BackboneOutput<'w>> {
+    let outputs = carve_outputs(config, cap, carver)?;
+    forward_into(config, cap, weights, pyr, outputs, carver, observe)
+}
+
+/// The backbone into `outputs` (from [`carve_outputs`]), with the working regions taken from
+/// `scratch` ([`plan::region`]); they are dead when this returns.
+pub fn forward_into<'w>(
+    config: &ModelConfig,
+    cap: &Capacity,
+    weights: &BackboneWeights<'_>,
+    pyr: &PyramidView<'_>,
+    outputs: OutputRegions<'w>,
+    scratch: &mut Carver<'_>,
     mut observe: impl FnMut(Scope, &[f32], usize),
 ) -> Result<BackboneOutput<'w>> {
     check_capacity(config, cap, pyr)?;
@@ -93,29 +133,49 @@ pub fn forward<'w>(
             .map(|r| r.bytes / size)
             .ok_or(Error::Internal)
     };
+    let OutputRegions { fine, coarse } = outputs;
+    let fine_rows = pyr.levels[1].points.len() * decoder_out(config, 1);
+    let coarse_rows = pyr.levels[l - 1].points.len() * config.coarse_channels();
+    if fine.len() < fine_rows || coarse.len() < coarse_rows {
+        return Err(Error::Internal);
+    }
+    let carver = scratch;
     let n0 = pyr.levels[0].points.len();
     let input_dim = config.backbone.input_dim as usize;
     let input = carver.take::<f32>(elems(0, 4)?)?;
     let input = &mut input[..n0 * input_dim];
     input.fill(1.0);
-    let mut features: heapless::Vec<&'w mut [f32], { crate::config::MAX_STAGES }> =
+    let mut features: heapless::Vec<&mut [f32], { crate::config::MAX_STAGES }> =
         heapless::Vec::new();
-    for s in 0..l {
-        let buf = carver.take::<f32>(elems(1 + s, 4)?)?;
-        let _ = features.push(buf);
+    let mut next = 1;
+    let shared = plan::level2_shares_level0(config);
+    {
+        let (mut fine, mut coarse) = (Some(&mut *fine), Some(&mut *coarse));
+        for s in 0..l {
+            let buf: &mut [f32] = if s == 1 {
+                fine.take().ok_or(Error::Internal)?
+            } else if s == l - 1 {
+                coarse.take().ok_or(Error::Internal)?
+            } else if s == 2 && shared {
+                // Moved over from level 0 when level 2 starts.
+                &mut []
+            } else {
+                next += 1;
+                carver.take::<f32>(elems(next - 1, 4)?)?
+            };
+            features.push(buf).map_err(|_| Error::Internal)?;
+        }
     }
-    let block_a = carver.take::<f32>(elems(1 + l, 4)?)?;
+    let block_a = carver.take::<f32>(elems(next, 4)?)?;
     let mut b = Buffers {
-        block_b: carver.take(elems(2 + l, 4)?)?,
-        mid_a: carver.take(elems(3 + l, 4)?)?,
-        mid_b: carver.take(elems(4 + l, 4)?)?,
-        gathered: carver.take(elems(5 + l, 4)?)?,
-        row_sums: carver.take(elems(6 + l, 4)?)?,
-        stats: carver.take(elems(7 + l, 8)?)?,
-        widen: carver.take(elems(8 + l, 4)?)?,
+        block_b: carver.take(elems(next + 1, 4)?)?,
+        mid_a: carver.take(elems(next + 2, 4)?)?,
+        mid_b: carver.take(elems(next + 3, 4)?)?,
+        gathered: carver.take(elems(next + 4, 4)?)?,
+        row_sums: carver.take(elems(next + 5, 4)?)?,
+        stats: carver.take(elems(next + 6, 8)?)?,
+        widen: carver.take(elems(next + 7, 4)?)?,
     };
-    let up_proj = carver.take::<f32>(elems(9 + l, 4)?)?;
-    let latent = carver.take::<f32>(elems(10 + l, 4)?)?;
 
     // Encoder.
     for s in 0..l {
@@ -161,6 +221,10 @@ pub fn forward<'w>(
             b.residual(config, res, pyr, 0, out, init, c, dst)?;
             observe(scope(1), dst, c);
         } else {
+            if s == 2 && shared {
+                // f_0 was last read by level 1's strided block.
+                features[2] = core::mem::take(&mut features[0]);
+            }
             let cp = config.stage_channels(s - 1);
             let np = pyr.levels[s - 1].points.len();
             let [
@@ -186,12 +250,8 @@ pub fn forward<'w>(
         }
     }
 
-    // Decoder: latent_s = Unary([up(latent_{s+1}) ‖ f_s]) for s = L−2 … 1 (facts §3.3).
-    let half = latent.len() / 2;
-    let (lat_a, lat_b) = latent.split_at_mut(half);
-    let mut bufs = [lat_a, lat_b];
-    let mut prev_is_coarse = true;
-    let mut which = 0usize;
+    // Decoder: latent_s = Unary([up(latent_{s+1}) ‖ f_s]) for s = L−2 … 1 (facts §3.3), each
+    // computed in `block_a` and written over f_s, which nothing reads again.
     for (di, s) in (1..l - 1).rev().enumerate() {
         let u: &Unary<'_> = weights.decoder.get(di).ok_or(Error::Internal)?;
         let nq = pyr.levels[s].points.len();
@@ -201,19 +261,10 @@ pub fn forward<'w>(
         let c_skip = config.stage_channels(s);
         let out = decoder_out(config, s);
         let k_total = c_up + c_skip;
-        let (cur, other) = {
-            let [x, y] = &mut bufs;
-            if which == 0 { (x, y) } else { (y, x) }
-        };
-        let coarse: &[f32] = if prev_is_coarse {
-            &features[s + 1][..nc * c_up]
-        } else {
-            &other[..nc * c_up]
-        };
         // Z = up-part of the weight applied at the coarse level, then gathered (exact).
-        let z = &mut up_proj[..nc * out];
+        let z = b.mid_a.get_mut(..nc * out).ok_or(Error::Internal)?;
         ops::matmul_weight(
-            coarse,
+            &features[s + 1][..nc * c_up],
             nc,
             c_up,
             &u.mlp.weight,
@@ -227,7 +278,7 @@ pub fn forward<'w>(
             false,
             b.widen,
         )?;
-        let y = &mut cur[..nq * out];
+        let y = &mut block_a[..nq * out];
         ops::matmul_weight(
             &features[s][..nq * c_skip],
             nq,
@@ -268,21 +319,16 @@ pub fn forward<'w>(
             leaky_relu(y);
         }
         observe(Scope::Decoder { stage: s as u8 }, y, out);
-        prev_is_coarse = false;
-        which ^= 1;
+        features[s]
+            .get_mut(..nq * out)
+            .ok_or(Error::Internal)?
+            .copy_from_slice(y);
     }
-    let fine_rows = pyr.levels[1].points.len() * decoder_out(config, 1);
-    let [a, bb] = bufs;
-    let feats_f: &'w [f32] = if which == 1 {
-        &a[..fine_rows]
-    } else {
-        &bb[..fine_rows]
-    };
-    let nl = pyr.levels[l - 1].points.len() * config.coarse_channels();
-    let last = features.pop().ok_or(Error::Internal)?;
+    drop(features);
+    let (fine, coarse): (&'w [f32], &'w [f32]) = (fine, coarse);
     Ok(BackboneOutput {
-        feats_f,
-        feats_c: &last[..nl],
+        feats_f: &fine[..fine_rows],
+        feats_c: &coarse[..coarse_rows],
     })
 }
 

@@ -5,4 +5,4 @@ pub mod ops;
 pub mod params;
 pub mod plan;
 
-pub use forward::{BackboneOutput, forward};
+pub use forward::{BackboneOutput, OutputRegions, carve_outputs, forward, forward_into};

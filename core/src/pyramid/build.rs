@@ -8,8 +8,10 @@
 //!   (level s → level s+1, r_{s+1}, L_{s+1}). `upsampling[0]` is never used by the backbone
 //!   (facts §1.4) and is left empty (width 0), as the workspace plan does not size it.
 //!
-//! Regions are taken from the carver in exactly the order of [`crate::workspace::region`];
-//! [`region_count`] of them.
+//! Regions are taken from the carver in exactly the order of
+//! [`crate::workspace::pyramid_region`]; [`region_count`] of them. [`crate::register`] takes
+//! the points ([`carve_points`]) for the whole call and the tables and scratch from a carver
+//! scope the backbone reuses ([`build_into`]).
 
 use heapless::Vec;
 
@@ -19,16 +21,21 @@ use crate::input::{Point, validate_pair};
 use crate::pyramid::grid::voxelize;
 use crate::pyramid::radius::{RadiusScratch, radius_table};
 use crate::pyramid::{Level, PyramidView, Table};
-use crate::workspace::{Capacity, Carver, region};
+use crate::workspace::{Capacity, Carver, pyramid_region};
 
-/// Number of workspace regions the pyramid takes (the first ones of the plan): the input,
-/// L − 1 point levels, L + (L − 1) + (L − 2) tables and 4 scratch regions.
+/// Number of workspace regions the pyramid takes: the input, L − 1 point levels,
+/// L + (L − 1) + (L − 2) tables and 4 scratch regions.
 pub const fn region_count(config: &ModelConfig) -> usize {
     let l = config.num_stages();
     1 + l.saturating_sub(1) + l + l.saturating_sub(1) + l.saturating_sub(2) + 4
 }
 
-/// Hands out the pyramid's regions in plan order, checking each against [`region`].
+/// Bytes of the pyramid's regions alone, each padded (the arena [`build`] needs).
+pub const fn bytes(config: &ModelConfig, cap: &Capacity) -> usize {
+    crate::workspace::plan_bytes!(pyramid_region, config, cap)
+}
+
+/// Hands out the pyramid's regions in plan order, checking each against [`pyramid_region`].
 struct Plan<'a, 'w> {
     config: &'a ModelConfig,
     cap: &'a Capacity,
@@ -39,7 +46,7 @@ struct Plan<'a, 'w> {
 impl<'w> Plan<'_, 'w> {
     /// The next region, which the plan must call `name`, as a slice of `T`.
     fn take<T: bytemuck::Pod>(&mut self, name: &str) -> Result<&'w mut [T]> {
-        let reg = region(self.config, self.cap, self.next)
+        let reg = pyramid_region(self.config, self.cap, self.next)
             .filter(|r| r.name == name)
             .ok_or(Error::InvalidCapacity {
                 field: "workspace plan",
@@ -49,10 +56,15 @@ impl<'w> Plan<'_, 'w> {
     }
 }
 
-/// The carved pyramid regions, still writable.
-struct Regions<'w> {
+/// The carved point regions (input and levels 1..L), still writable.
+#[derive(Debug)]
+pub struct PointRegions<'w> {
     input: &'w mut [Point],
     points: Vec<&'w mut [Point], MAX_STAGES>,
+}
+
+/// The carved table and scratch regions, still writable.
+struct Regions<'w> {
     neighbors: Vec<&'w mut [u32], MAX_STAGES>,
     subsampling: Vec<&'w mut [u32], MAX_STAGES>,
     upsampling: Vec<&'w mut [u32], MAX_STAGES>,
@@ -64,23 +76,39 @@ const STAGES: Error = Error::InvalidConfig {
     field: "backbone.num_stages",
 };
 
+/// Takes the input and point regions (the first L of [`pyramid_region`]).
+pub fn carve_points<'w>(
+    config: &ModelConfig,
+    cap: &Capacity,
+    carver: &mut Carver<'w>,
+) -> Result<PointRegions<'w>> {
+    config.validate()?;
+    let mut plan = Plan {
+        config,
+        cap,
+        carver,
+        next: 0,
+    };
+    let input = plan.take("input.points")?;
+    let mut points = Vec::new();
+    for _ in 1..config.num_stages() {
+        points
+            .push(plan.take("pyramid.points")?)
+            .map_err(|_| STAGES)?;
+    }
+    Ok(PointRegions { input, points })
+}
+
 impl<'w> Regions<'w> {
-    /// Takes every pyramid region in the order of [`region`].
+    /// Takes the table and scratch regions, in the order of [`pyramid_region`].
     fn carve(config: &ModelConfig, cap: &Capacity, carver: &mut Carver<'w>) -> Result<Self> {
         let l = config.num_stages();
         let mut plan = Plan {
             config,
             cap,
             carver,
-            next: 0,
+            next: l,
         };
-        let input = plan.take("input.points")?;
-        let mut points = Vec::new();
-        for _ in 1..l {
-            points
-                .push(plan.take("pyramid.points")?)
-                .map_err(|_| STAGES)?;
-        }
         let mut neighbors = Vec::new();
         for _ in 0..l {
             neighbors
@@ -102,8 +130,6 @@ impl<'w> Regions<'w> {
         let sorted = plan.take("pyramid.scratch.points")?;
         let candidates = plan.take("pyramid.scratch.candidates")?;
         Ok(Regions {
-            input,
-            points,
             neighbors,
             subsampling,
             upsampling,
@@ -209,7 +235,8 @@ fn superpoints_needed(config: &ModelConfig) -> u32 {
     }
 }
 
-/// Builds the pyramid of (`ref_points`, `src_points`) in the carver's arena (facts §1.4–1.6).
+/// Builds the pyramid of (`ref_points`, `src_points`) in the carver's arena (facts §1.4–1.6):
+/// [`carve_points`] then [`build_into`] with the same carver.
 ///
 /// Errors: the input checks of [`validate_pair`]; [`Error::CapacityExceeded`] with
 /// [`Resource::LevelPoints`] when a level of a cloud has more points than `cap.level(s)`
@@ -225,25 +252,48 @@ pub fn build<'w>(
     ref_points: &[Point],
     src_points: &[Point],
 ) -> Result<PyramidView<'w>> {
+    let points = carve_points(config, cap, carver)?;
+    Ok(build_into(config, cap, points, carver, ref_points, src_points)?.view)
+}
+
+/// A built pyramid: the levels, which live as long as their point regions, and the view with
+/// the tables, which lives as long as the table regions.
+#[derive(Debug, Clone)]
+pub struct Built<'w, 's> {
+    /// Levels 0..L.
+    pub levels: Vec<Level<'w>, MAX_STAGES>,
+    /// The whole pyramid.
+    pub view: PyramidView<'s>,
+}
+
+/// Builds the pyramid into `points` (from [`carve_points`]) with the tables and scratch taken
+/// from `scratch`; the errors of [`build`].
+pub fn build_into<'w: 's, 's>(
+    config: &ModelConfig,
+    cap: &Capacity,
+    points: PointRegions<'w>,
+    scratch: &mut Carver<'s>,
+    ref_points: &[Point],
+    src_points: &[Point],
+) -> Result<Built<'w, 's>> {
     config.validate()?;
     cap.validate(config)?;
     validate_pair(config, cap, ref_points, src_points)?;
     let l = config.num_stages();
     let Regions {
-        input,
-        points,
         neighbors,
         subsampling,
         upsampling,
         voxel_keys,
-        mut scratch,
-    } = Regions::carve(config, cap, carver)?;
+        scratch: mut radius,
+    } = Regions::carve(config, cap, scratch)?;
+    let PointRegions { input, points } = points;
 
-    let mut view = PyramidView::default();
+    let mut levels: Vec<Level<'w>, MAX_STAGES> = Vec::new();
     let level0 = stack_input(input, ref_points, src_points);
-    view.levels.push(level0).map_err(|_| STAGES)?;
+    levels.push(level0).map_err(|_| STAGES)?;
     for (s, out) in (1..l).zip(points) {
-        let prev = *view.levels.last().ok_or(STAGES)?;
+        let prev = *levels.last().ok_or(STAGES)?;
         let level = subsample_level(config, cap, s, prev, voxel_keys, out)?;
         if s == 1 {
             let k = config.matching.num_points_in_patch as u32;
@@ -252,23 +302,26 @@ pub fn build<'w>(
         if s == l - 1 {
             require(&level, Shortage::Superpoints, superpoints_needed(config))?;
         }
-        view.levels.push(level).map_err(|_| STAGES)?;
+        levels.push(level).map_err(|_| STAGES)?;
     }
 
     // The voxel keys and the radius search's support entries share one region.
-    scratch.supports = voxel_keys;
-    let levels = view.levels.clone();
+    radius.supports = voxel_keys;
+    let mut view = PyramidView::default();
+    for lv in &levels {
+        view.levels.push(*lv).map_err(|_| STAGES)?;
+    }
     let level = |s: usize| levels.get(s).copied().ok_or(STAGES);
     for (s, out) in neighbors.into_iter().enumerate() {
         let lv = level(s)?;
         let r = config.radius(s);
-        let t = radius_table(lv, lv, r, config.neighbor_limit(s), out, &mut scratch)?;
+        let t = radius_table(lv, lv, r, config.neighbor_limit(s), out, &mut radius)?;
         view.neighbors.push(t).map_err(|_| STAGES)?;
     }
     for (s, out) in subsampling.into_iter().enumerate() {
         let (q, sup) = (level(s + 1)?, level(s)?);
         let r = config.radius(s);
-        let t = radius_table(q, sup, r, config.neighbor_limit(s), out, &mut scratch)?;
+        let t = radius_table(q, sup, r, config.neighbor_limit(s), out, &mut radius)?;
         view.subsampling.push(t).map_err(|_| STAGES)?;
     }
     let unused = Table {
@@ -281,8 +334,8 @@ pub fn build<'w>(
         let (q, sup) = (level(s)?, level(s + 1)?);
         let r = config.radius(s + 1);
         let limit = config.neighbor_limit(s + 1);
-        let t = radius_table(q, sup, r, limit, out, &mut scratch)?;
+        let t = radius_table(q, sup, r, limit, out, &mut radius)?;
         view.upsampling.push(t).map_err(|_| STAGES)?;
     }
-    Ok(view)
+    Ok(Built { levels, view })
 }
