@@ -71,6 +71,9 @@
 // Invalid capacity description.
 #define SPEAL_ERR_INVALID_CAPACITY 25
 
+// Features or skeleton points came out NaN or infinite (non-finite or overflowing weights).
+#define SPEAL_ERR_NON_FINITE_FEATURE 26
+
 // Null pointer argument.
 #define SPEAL_ERR_NULL_ARGUMENT 30
 

@@ -63,6 +63,8 @@ pub const SPEAL_ERR_CAPACITY_EXCEEDED: i32 = 23;
 pub const SPEAL_ERR_MEMORY_MISALIGNED: i32 = 24;
 /// Invalid capacity description.
 pub const SPEAL_ERR_INVALID_CAPACITY: i32 = 25;
+/// Features or skeleton points came out NaN or infinite (non-finite or overflowing weights).
+pub const SPEAL_ERR_NON_FINITE_FEATURE: i32 = 26;
 /// Null pointer argument.
 pub const SPEAL_ERR_NULL_ARGUMENT: i32 = 30;
 /// Internal consistency check failed (a bug, not an input problem).
@@ -76,7 +78,7 @@ const _: () = {
     let key = TensorKey::new(Scope::Root, "");
     let s = Shape::SCALAR;
     let c = CloudId::Ref;
-    let checks: [(Error, i32); 20] = [
+    let checks: [(Error, i32); 21] = [
         (Error::Internal, SPEAL_ERR_INTERNAL),
         (Error::BadMagic, SPEAL_ERR_BAD_MAGIC),
         (
@@ -118,6 +120,10 @@ const _: () = {
             SPEAL_ERR_UNEXPECTED_TENSOR,
         ),
         (Error::EmptyCloud { cloud: c }, SPEAL_ERR_EMPTY_CLOUD),
+        (
+            Error::NonFiniteFeature { cloud: c },
+            SPEAL_ERR_NON_FINITE_FEATURE,
+        ),
         (
             Error::NonFiniteCoordinate { cloud: c, index: 0 },
             SPEAL_ERR_NON_FINITE,

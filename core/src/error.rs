@@ -154,6 +154,12 @@ pub enum Error {
         /// Index of the first offending point.
         index: u32,
     },
+    /// A stage's features (or the skeleton derived from them) are NaN or infinite: the model's
+    /// weights are not finite or overflow on this input.
+    NonFiniteFeature {
+        /// Which cloud.
+        cloud: CloudId,
+    },
     /// A cloud is too small for the model (e.g. fewer fine points than the patch size).
     TooFewPoints {
         /// Which cloud.
@@ -211,6 +217,7 @@ impl Error {
             Error::CapacityExceeded { .. } => 23,
             Error::MemoryMisaligned { .. } => 24,
             Error::InvalidCapacity { .. } => 25,
+            Error::NonFiniteFeature { .. } => 26,
             Error::NullArgument => 30,
             Error::Internal => 99,
         }
@@ -238,6 +245,10 @@ impl Error {
         (23, c"capacity exceeded"),
         (24, c"caller memory misaligned"),
         (25, c"invalid capacity description"),
+        (
+            26,
+            c"non-finite features: the model's weights are not finite or overflow",
+        ),
         (30, c"null pointer argument"),
         (99, c"internal consistency check failed"),
     ];
@@ -296,7 +307,9 @@ impl fmt::Display for Error {
             Error::InvalidConfig { field } | Error::InvalidCapacity { field } => {
                 write!(f, ": {field}")
             }
-            Error::EmptyCloud { cloud } => write!(f, ": {} cloud", cloud.name()),
+            Error::EmptyCloud { cloud } | Error::NonFiniteFeature { cloud } => {
+                write!(f, ": {} cloud", cloud.name())
+            }
             Error::NonFiniteCoordinate { cloud, index } => {
                 write!(f, ": {} cloud, point {index}", cloud.name())
             }

@@ -241,6 +241,7 @@ fn engine_message(e: &Error, req: &Request<'_>) -> String {
     let cloud = match *e {
         Error::EmptyCloud { cloud }
         | Error::NonFiniteCoordinate { cloud, .. }
+        | Error::NonFiniteFeature { cloud }
         | Error::TooFewPoints { cloud, .. } => Some(cloud),
         _ => None,
     };

@@ -168,3 +168,52 @@ fn translated_copy_recovers_the_shift_with_skeletons() {
     c.validate().unwrap();
     translated_copy(c, "3dmatch-small with 16 skeleton points");
 }
+
+/// Weights that are not finite give a typed error from the first stage that sees the
+/// features, never NaN results: the coarse head's output projection (superpoint features),
+/// then the last decoder layer (fine features only).
+#[test]
+fn non_finite_weights_give_a_typed_error() {
+    let config = Preset::GeoTransformer3DMatchSmall.config();
+    let g = Golden::case("geotransformer_3dmatch_small");
+    let sd = read_safetensors(&g.dir.join("model.safetensors")).unwrap();
+    let path =
+        shared_dir().join("data/3dmatch/fragments_2p5cm/7-scenes-redkitchen/cloud_bin_0.npy");
+    let r = speal_exporter::cloud::read_cloud(&path).unwrap().points;
+    let s: Vec<Point> = r.iter().map(|p| [p[0] + 0.3, p[1], p[2]]).collect();
+    let cap = Capacity::for_points(r.len() as u32);
+    let mut arena = arena_for(&config, &cap);
+    for (poisoned, value) in [
+        ("transformer.out_proj.weight", f32::NAN),
+        ("backbone.decoder2.mlp.weight", f32::INFINITY),
+    ] {
+        let bytes = blob_from_fn(&config, DType::F32, |name, _| {
+            let mut v = sd.get(name).unwrap().values.clone();
+            if name == poisoned {
+                v[3] = value;
+            }
+            v
+        })
+        .unwrap();
+        let blob = AlignedBytes::copy_from(&bytes);
+        let model = Model::open(blob.as_slice()).unwrap();
+        let err = register(
+            &model,
+            &cap,
+            bytemuck::cast_slice_mut(&mut arena),
+            &s,
+            &r,
+            Options::default(),
+        )
+        .map(|o| o.transform)
+        .unwrap_err();
+        assert_eq!(
+            err,
+            speal_core::Error::NonFiniteFeature {
+                cloud: speal_core::error::CloudId::Ref
+            },
+            "{poisoned}"
+        );
+        assert_eq!(err.code(), 26);
+    }
+}

@@ -113,6 +113,14 @@ fn check_input(
     {
         return Err(Error::Internal);
     }
+    if !input
+        .feats
+        .iter()
+        .chain(input.skeleton_feats)
+        .all(|v| v.is_finite())
+    {
+        return Err(Error::NonFiniteFeature { cloud });
+    }
     check_finite(cloud, input.skeleton)
 }
 
@@ -122,8 +130,8 @@ fn check_input(
 /// Errors: capacity exceeded ([`Error::CapacityExceeded`], fine points as
 /// `LevelPoints(1)`), fewer fine points than `K` or no nodes ([`Error::TooFewPoints`]),
 /// non-finite coordinates ([`Error::NonFiniteCoordinate`], the index within the offending
-/// array: nodes, then fine points, then skeleton points), inconsistent lengths
-/// ([`Error::Internal`]).
+/// array: nodes, then fine points, then skeleton points), non-finite superpoint or skeletal
+/// features ([`Error::NonFiniteFeature`]), inconsistent lengths ([`Error::Internal`]).
 pub fn match_coarse<'w>(
     config: &ModelConfig,
     cap: &Capacity,

@@ -113,7 +113,8 @@ pub struct Registration<'w> {
 /// Errors: an invalid configuration, or `registration.correspondence_limit ≠ 0` (only the
 /// official "no limit" is implemented), is [`Error::InvalidConfig`]; a non-finite α is
 /// [`Error::InvalidConfig`] naming `optimal_transport.alpha`; a non-finite fine point is
-/// [`Error::NonFiniteCoordinate`]; more dense correspondences than
+/// [`Error::NonFiniteCoordinate`], a non-finite fine feature [`Error::NonFiniteFeature`]; more
+/// dense correspondences than
 /// [`Capacity::correspondences`] is [`Error::CapacityExceeded`] with resource
 /// [`Resource::Correspondences`] and the exact count needed (nothing is truncated); malformed
 /// stage inputs (feature rows not N_f × c, patch tables of different lengths or not a multiple
@@ -326,6 +327,9 @@ fn check_cloud(id: CloudId, cloud: &FineCloud<'_>, c: usize) -> Result<()> {
             cloud: id,
             index: index as u32,
         });
+    }
+    if !cloud.feats.iter().all(|v| v.is_finite()) {
+        return Err(Error::NonFiniteFeature { cloud: id });
     }
     Ok(())
 }
