@@ -6,7 +6,7 @@
 use proptest::prelude::*;
 use speal_core::error::{CloudId, Resource};
 use speal_core::input::Point;
-use speal_core::registration::kabsch::{IDENTITY, Transform, apply, weighted_kabsch};
+use speal_core::registration::kabsch::{IDENTITY, Transform, apply, residual, weighted_kabsch};
 use speal_core::registration::optimal_transport::{
     MASKED, OtPath, OtProblem, OtScratch, SinkhornMode, VECTORS, optimal_transport,
 };
@@ -699,6 +699,65 @@ proptest! {
     }
 }
 
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+
+    /// `correspondence_limit = n` below the count (facts §5.5): the returned correspondences
+    /// and the chunk hypotheses are those of the unlimited run; the inliers and every
+    /// refinement solve are those of the n best by score (ties by index), rebuilt here.
+    #[test]
+    fn correspondence_limit_verifies_on_the_best(scene in arb_scene(3, 10), frac in 0.2f64..0.9) {
+        let cap = Capacity::for_points(scene.points[0].len() as u32);
+        let mut free_local = Vec::new();
+        let (free, _) = run_scene(&scene, &cap, SinkhornMode::Fast, |o| {
+            if let Observed::LocalTransform { transform, .. } = o {
+                free_local.push(*transform);
+            }
+        });
+        let free = free.unwrap();
+        let count = free.scores.len();
+        let n = ((count as f64 * frac) as usize).max(1);
+        prop_assume!(n < count);
+        let mut limited = scene.clone();
+        limited.config.registration.correspondence_limit = n as u32;
+        let (mut local, mut refined) = (Vec::new(), Vec::new());
+        let (out, taken) = run_scene(&limited, &cap, SinkhornMode::Fast, |o| match o {
+            Observed::LocalTransform { transform, .. } => local.push(*transform),
+            Observed::Refinement { transform, .. } => refined.push(*transform),
+            _ => {}
+        });
+        let out = out.unwrap();
+        prop_assert_eq!(taken, plan::bytes(&limited.config, &cap));
+        prop_assert_eq!(&out.ref_points, &free.ref_points);
+        prop_assert_eq!(&out.src_points, &free.src_points);
+        prop_assert_eq!(&out.scores, &free.scores);
+        prop_assert_eq!(&local, &free_local);
+        let mut order: Vec<usize> = (0..count).collect();
+        order.sort_by(|&a, &b| free.scores[b].total_cmp(&free.scores[a]).then(a.cmp(&b)));
+        order.truncate(n);
+        let vx: Vec<Point> = order.iter().map(|&i| free.ref_points[i]).collect();
+        let vy: Vec<Point> = order.iter().map(|&i| free.src_points[i]).collect();
+        let vw: Vec<f32> = order.iter().map(|&i| free.scores[i]).collect();
+        let radius = limited.config.registration.acceptance_radius;
+        let inside = |t: &Transform, c: usize| residual(t, &vx[c], &vy[c]) < radius;
+        let inliers = |t: &Transform| (0..n).filter(|&c| inside(t, c)).count() as u32;
+        let seed = match local.iter().map(inliers).max() {
+            Some(best) => *local.iter().find(|t| inliers(t) == best).unwrap(),
+            None => weighted_kabsch(&vx, &vy, &vw),
+        };
+        prop_assert_eq!(out.inliers, inliers(&seed));
+        let mut t = seed;
+        let steps = (limited.config.registration.num_refinement_steps as usize).max(1);
+        prop_assert_eq!(refined.len(), steps);
+        for want in &refined {
+            let w: Vec<f32> = (0..n).map(|c| if inside(&t, c) { vw[c] } else { 0.0 }).collect();
+            t = weighted_kabsch(&vx, &vy, &w);
+            prop_assert_eq!(&t, want);
+        }
+        prop_assert_eq!(out.transform, t);
+    }
+}
+
 /// More correspondences than the capacity: a typed error with the exact count, never a
 /// truncated list; exactly the count fits.
 #[test]
@@ -806,14 +865,6 @@ fn typed_errors_and_empty_input() {
         Error::NonFiniteCoordinate {
             cloud: CloudId::Src,
             index: 2
-        }
-    );
-    let mut s = base.clone();
-    s.config.registration.correspondence_limit = 100;
-    assert_eq!(
-        err(&s),
-        Error::InvalidConfig {
-            field: "registration.correspondence_limit"
         }
     );
     let mut s = base.clone();

@@ -15,6 +15,7 @@
 use crate::config::ModelConfig;
 use crate::error::{CloudId, Error, Resource, Result};
 use crate::input::Point;
+use crate::matching::topk::TopK as Best;
 use crate::registration::kabsch::{Transform, inlier_bound, squared_residual, weighted_kabsch};
 use crate::registration::optimal_transport::{
     OtPath, OtProblem, OtScratch, SinkhornMode, optimal_transport, patch_scores,
@@ -110,8 +111,13 @@ pub struct Registration<'w> {
 /// Runs optimal transport and local-to-global registration on the P patch pairs (facts
 /// §5.4–5.6), taking the regions of [`plan::region`] from `carver`.
 ///
-/// Errors: an invalid configuration, or `registration.correspondence_limit ≠ 0` (only the
-/// official "no limit" is implemented), is [`Error::InvalidConfig`]; a non-finite α is
+/// With `registration.correspondence_limit = n ≠ 0` and more than `n` dense correspondences,
+/// the hypotheses are still estimated on the chunks of all of them, but inliers are counted,
+/// and the refinement runs, on the verification set: the `n` best by score (descending; ties
+/// by ascending enumeration index, where the official `topk` leaves the order open). The
+/// returned correspondences are all of them either way (facts §5.5).
+///
+/// Errors: an invalid configuration is [`Error::InvalidConfig`]; a non-finite α is
 /// [`Error::InvalidConfig`] naming `optimal_transport.alpha`; a non-finite fine point is
 /// [`Error::NonFiniteCoordinate`], a non-finite fine feature [`Error::NonFiniteFeature`]; more
 /// dense correspondences than
@@ -133,11 +139,6 @@ pub fn register<'w>(
 ) -> Result<Registration<'w>> {
     config.validate()?;
     let r = &config.registration;
-    if r.correspondence_limit != 0 {
-        return Err(Error::InvalidConfig {
-            field: "registration.correspondence_limit",
-        });
-    }
     if !alpha.is_finite() {
         return Err(Error::InvalidConfig {
             field: "optimal_transport.alpha",
@@ -177,6 +178,11 @@ pub fn register<'w>(
     let corr_scores = carver.take::<f32>(elems(14, 4)?)?;
     let weights = carver.take::<f32>(elems(15, 4)?)?;
     let starts = carver.take::<u32>(elems(16, 4)?)?;
+    let verify_scores = carver.take::<f32>(elems(17, 4)?)?;
+    let verify_index = carver.take::<u32>(elems(18, 4)?)?;
+    let verify_aux = carver.take::<u32>(elems(19, 4)?)?;
+    let verify_ref = carver.take::<Point>(elems(20, size_of::<Point>())?)?;
+    let verify_src = carver.take::<Point>(elems(21, size_of::<Point>())?)?;
     let capacity = corr_scores.len();
 
     let masks: &mut [bool] =
@@ -251,8 +257,28 @@ pub fn register<'w>(
     let corr_ref: &'w [Point] = &corr_ref[..count];
     let corr_src: &'w [Point] = &corr_src[..count];
     let corr_scores: &'w [f32] = &corr_scores[..count];
-    let weights = &mut weights[..count];
     let bound = inlier_bound(r.acceptance_radius);
+
+    // The verification set: all correspondences, or the best `correspondence_limit`.
+    let limit = r.correspondence_limit as usize;
+    let (v_ref, v_src, v_scores): (&[Point], &[Point], &[f32]) = if limit != 0 && count > limit {
+        let mut best = Best::new(&mut *verify_scores, &mut *verify_index, &mut *verify_aux);
+        for (i, &s) in corr_scores.iter().enumerate() {
+            best.push(s, i as u32, 0);
+        }
+        let n = best.finish();
+        if n != limit || verify_ref.len() < n || verify_src.len() < n {
+            return Err(Error::Internal);
+        }
+        for (v, &i) in verify_index[..n].iter().enumerate() {
+            verify_ref[v] = corr_ref[i as usize];
+            verify_src[v] = corr_src[i as usize];
+        }
+        (&verify_ref[..n], &verify_src[..n], &verify_scores[..n])
+    } else {
+        (corr_ref, corr_src, corr_scores)
+    };
+    let weights = &mut weights[..v_scores.len()];
 
     // Pass 2: one hypothesis per chunk with enough correspondences.
     let threshold = r.correspondence_threshold as usize;
@@ -270,7 +296,7 @@ pub fn register<'w>(
                 &corr_src[start..end],
                 &corr_scores[start..end],
             );
-            let inliers = count_inliers(&t, corr_ref, corr_src, bound);
+            let inliers = count_inliers(&t, v_ref, v_src, bound);
             observe(Observed::LocalTransform {
                 index: hypotheses as usize,
                 transform: &t,
@@ -287,8 +313,8 @@ pub fn register<'w>(
         Some(b) => b,
         // Degenerate branch: seed with all correspondences.
         None => {
-            let t = weighted_kabsch(corr_ref, corr_src, corr_scores);
-            (t, count_inliers(&t, corr_ref, corr_src, bound))
+            let t = weighted_kabsch(v_ref, v_src, v_scores);
+            (t, count_inliers(&t, v_ref, v_src, bound))
         }
     };
 
@@ -296,8 +322,8 @@ pub fn register<'w>(
     let mut transform = seed;
     let solves = 1 + (r.num_refinement_steps as usize).saturating_sub(1);
     for step in 0..solves {
-        mask_scores(&transform, corr_ref, corr_src, corr_scores, bound, weights);
-        transform = weighted_kabsch(corr_ref, corr_src, weights);
+        mask_scores(&transform, v_ref, v_src, v_scores, bound, weights);
+        transform = weighted_kabsch(v_ref, v_src, weights);
         observe(Observed::Refinement {
             step,
             transform: &transform,

@@ -28,6 +28,15 @@ pub const fn correspondences(c: &ModelConfig, cap: &Capacity) -> usize {
     cap.correspondences(c) as usize
 }
 
+/// Size of the verification set: `correspondence_limit` (0 = no limit, no set), at most the
+/// dense correspondences held (facts §5.5).
+pub const fn verification(c: &ModelConfig, cap: &Capacity) -> usize {
+    min(
+        c.registration.correspondence_limit as usize,
+        correspondences(c, cap),
+    )
+}
+
 /// The `i`-th registration region, or `None` past the last. Order is the order
 /// [`crate::registration::register`] takes them in.
 pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
@@ -36,7 +45,8 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
     let width = c.backbone.output_dim as usize;
     let corr = correspondences(c, cap);
     let top = min(c.registration.topk as usize, k);
-    let list: [(&'static str, usize); 17] = [
+    let verify = verification(c, cap);
+    let list: [(&'static str, usize); 22] = [
         ("registration.ref_feats", k * width * F32),
         ("registration.src_feats", k * width * F32),
         ("registration.scores", k * k * F32),
@@ -54,6 +64,11 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
         ("registration.corr_scores", corr * F32),
         ("registration.weights", corr * F32),
         ("registration.chunk_starts", corr.div_ceil(32) * U32),
+        ("registration.verify_scores", verify * F32),
+        ("registration.verify_index", verify * U32),
+        ("registration.verify_aux", verify * U32),
+        ("registration.verify_ref_points", verify * POINT),
+        ("registration.verify_src_points", verify * POINT),
     ];
     crate::workspace::listed(&list, i)
 }
