@@ -12,25 +12,25 @@ const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(),
 fn preset_workspace_bytes_are_pinned() {
     let pinned: &[(Preset, usize)] = &[
         // Kept 41 890 048 (points 930 000 + fine 20 480 000 + coarse 20 480 000, padded)
-        // + max(backbone phase 134 681 984, head phase 18 326 784): the pyramid's tables and
+        // + max(backbone phase 129 561 984, head phase 18 326 784): the pyramid's tables and
         // the backbone's working buffers, and after them the transformer (13 858 048),
         // matching (1 745 408) and registration (2 723 328) in the same bytes.
-        (Preset::GeoTransformerKitti, 176_572_032),
-        (Preset::GeoTransformer3DMatch, 143_266_176),
+        (Preset::GeoTransformerKitti, 171_452_032),
+        (Preset::GeoTransformer3DMatch, 138_146_176),
         // The head phase grows to 27 562 432 (SEM and 64 skeleton tokens), still under the
         // backbone phase.
-        (Preset::SpealKitti, 176_572_032),
-        (Preset::GeoTransformerKittiSmall, 68_443_776),
-        (Preset::GeoTransformer3DMatchSmall, 52_722_048),
-        (Preset::SpealKittiSmall, 68_443_776),
+        (Preset::SpealKitti, 171_452_032),
+        (Preset::GeoTransformerKittiSmall, 67_163_776),
+        (Preset::GeoTransformer3DMatchSmall, 51_442_048),
+        (Preset::SpealKittiSmall, 67_163_776),
     ];
     for &(p, bytes) in pinned {
         assert_eq!(workspace_bytes(&p.config(), &CAP), bytes, "{}", p.name());
     }
-    assert_eq!(KITTI_BYTES, 176_572_032);
+    assert_eq!(KITTI_BYTES, 171_452_032);
     assert_eq!(
         workspace::phase_bytes(&ModelConfig::geotransformer_kitti(), &CAP),
-        [41_890_048, 134_681_984, 18_326_784]
+        [41_890_048, 129_561_984, 18_326_784]
     );
     // A LiDAR-style capacity with per-level caps.
     let lidar = Capacity::for_points(20_000)
@@ -40,7 +40,7 @@ fn preset_workspace_bytes_are_pinned() {
         .with_level(4, 500);
     assert_eq!(
         workspace_bytes(&ModelConfig::geotransformer_kitti(), &lidar),
-        138_514_368
+        137_490_368
     );
 }
 

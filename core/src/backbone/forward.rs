@@ -262,7 +262,7 @@ pub fn forward_into<'w>(
         let out = decoder_out(config, s);
         let k_total = c_up + c_skip;
         // Z = up-part of the weight applied at the coarse level, then gathered (exact).
-        let z = b.mid_a.get_mut(..nc * out).ok_or(Error::Internal)?;
+        let z = b.block_b.get_mut(..nc * out).ok_or(Error::Internal)?;
         ops::matmul_weight(
             &features[s + 1][..nc * c_up],
             nc,

@@ -172,14 +172,14 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
     }
     i -= scratch_levels(c);
     let widest_k = max(k * max_kpconv_in(c), max_linear_in(c));
-    // `mid_a` also holds the decoder's coarse-level product (no bottleneck is live then).
+    // `block_b` also holds the decoder's coarse-level product (no shortcut is live then).
     let rest: [(&'static str, usize); 8] = [
         ("backbone.block_a", block_elems(c, cap) * F32),
-        ("backbone.block_b", block_elems(c, cap) * F32),
         (
-            "backbone.mid_a",
-            max(mid_elems(c, cap), up_proj_elems(c, cap)) * F32,
+            "backbone.block_b",
+            max(block_elems(c, cap), up_proj_elems(c, cap)) * F32,
         ),
+        ("backbone.mid_a", mid_elems(c, cap) * F32),
         ("backbone.mid_b", mid_elems(c, cap) * F32),
         (
             "backbone.kpconv_gathered",
