@@ -24,6 +24,18 @@ fn arena_for(config: &ModelConfig, cap: &Capacity) -> Vec<u64> {
     vec![0u64; workspace_bytes(config, cap) / 8 + 1]
 }
 
+/// `register(src, ref)` with the default options in `arena`.
+fn run<'w>(
+    model: &Model<'_>,
+    cap: &Capacity,
+    arena: &'w mut [u64],
+    src: &[Point],
+    reference: &[Point],
+) -> Result<speal_core::RegisterOutput<'w>, speal_core::Error> {
+    let bytes = bytemuck::cast_slice_mut(arena);
+    register(model, cap, bytes, src, reference, Options::default())
+}
+
 /// Index of the golden node at (bitwise or nearly) the same position as `p`.
 fn golden_node(nodes: &[Point], p: &Point) -> Option<usize> {
     nodes
@@ -43,15 +55,7 @@ fn golden_node_correspondences_from_raw_input() {
         let s = points(inputs.get("src_points_raw").f32());
         let cap = Capacity::for_points(r.len().max(s.len()) as u32);
         let mut arena = arena_for(&config, &cap);
-        let out = register(
-            &model,
-            &cap,
-            bytemuck::cast_slice_mut(&mut arena),
-            &s,
-            &r,
-            Options::default(),
-        )
-        .unwrap();
+        let out = run(&model, &cap, &mut arena, &s, &r).unwrap();
         let last = config.num_stages() - 1;
         let nodes = points(inputs.get(&format!("points_{last}")).f32());
         let n_ref = inputs.get(&format!("lengths_{last}")).i64()[0] as usize;
@@ -120,15 +124,7 @@ fn translated_copy(config: ModelConfig, name: &str) {
     let model = Model::open(blob.as_slice()).unwrap();
     let cap = Capacity::for_points(r.len() as u32);
     let mut arena = arena_for(&config, &cap);
-    let out = register(
-        &model,
-        &cap,
-        bytemuck::cast_slice_mut(&mut arena),
-        &s,
-        &r,
-        Options::default(),
-    )
-    .unwrap();
+    let out = run(&model, &cap, &mut arena, &s, &r).unwrap();
     let t = out.transform;
     let te: Vec<f32> = (0..3).map(|a| t[a][3] - shift[a]).collect();
     let rte = (te[0] * te[0] + te[1] * te[1] + te[2] * te[2]).sqrt();
@@ -197,16 +193,9 @@ fn non_finite_weights_give_a_typed_error() {
         .unwrap();
         let blob = AlignedBytes::copy_from(&bytes);
         let model = Model::open(blob.as_slice()).unwrap();
-        let err = register(
-            &model,
-            &cap,
-            bytemuck::cast_slice_mut(&mut arena),
-            &s,
-            &r,
-            Options::default(),
-        )
-        .map(|o| o.transform)
-        .unwrap_err();
+        let err = run(&model, &cap, &mut arena, &s, &r)
+            .map(|o| o.transform)
+            .unwrap_err();
         assert_eq!(
             err,
             speal_core::Error::NonFiniteFeature {
