@@ -213,3 +213,32 @@ impl Bytes<'_> {
         self.0
     }
 }
+
+/// A carver scope hands out bytes after its parent's regions; once it is dropped the same
+/// bytes are handed out again (how the head reuses the backbone phase), and a scope is
+/// bounded by the arena like its parent.
+#[test]
+fn carver_scopes_overlay() {
+    use speal_core::workspace::Carver;
+    let mut words = vec![0u64; 64];
+    let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut words);
+    let base = bytes.as_ptr() as usize;
+    let mut carver = Carver::new(bytes).unwrap();
+    let kept = carver.take::<f32>(16).unwrap();
+    kept.fill(7.0);
+    let first = {
+        let mut scope = carver.scope();
+        let a = scope.take::<f32>(32).unwrap();
+        a.fill(1.0);
+        assert_eq!(scope.offset(), 64 + 128);
+        assert!(scope.take::<u8>(512 - 192 + 1).is_err());
+        a.as_ptr() as usize
+    };
+    assert_eq!(carver.offset(), 64);
+    let b = carver.take::<f32>(32).unwrap();
+    assert_eq!(b.as_ptr() as usize, first);
+    assert_eq!(first - base, 64);
+    // Taken regions are zeroed; the kept region is untouched.
+    assert!(b.iter().all(|&v| v == 0.0));
+    assert!(kept.iter().all(|&v| v == 7.0));
+}
