@@ -102,17 +102,21 @@ pub fn exp_fast(x: f32) -> f32 {
     const LOG2E: f32 = core::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
+    // 1.5·2²³: adding it rounds |t| < 2²² to an integer held in the low mantissa bits.
+    const SHIFT: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 88.0);
-    // Round to nearest without `floor` (not in `core`): truncation of x·log₂e ± 0.5.
-    let t = x * LOG2E;
-    let n = (if t < 0.0 { t - 0.5 } else { t + 0.5 }) as i32 as f32;
+    // Round to nearest without `floor` (not in `core`) or a float-to-int conversion (whose
+    // saturating form does not vectorise).
+    let y = x * LOG2E + SHIFT;
+    let n = y - SHIFT;
+    let ni = (y.to_bits() as i32).wrapping_sub(SHIFT.to_bits() as i32);
     let r = (x - n * LN2_HI) - n * LN2_LO;
     // Taylor terms up to r⁶/720 (|r| ≤ 0.347: truncation < 1e-8 relative).
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    let bits = ((n as i32 + 127) as u32) << 23;
+    let bits = (ni.wrapping_add(127) as u32) << 23;
     p * f32::from_bits(bits)
 }
 

@@ -12,19 +12,19 @@ const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(),
 fn preset_workspace_bytes_are_pinned() {
     let pinned: &[(Preset, usize)] = &[
         // Pyramid 32 081 024 + backbone 211 051 008 (checked by hand for this entry)
-        // + transformer 13 858 048 + matching 1 745 408 + registration 2 723 328.
-        (Preset::GeoTransformerKitti, 261_458_816),
-        (Preset::GeoTransformer3DMatch, 257_376_640),
-        // + SEM 4 139 968; transformer 18 951 744 with 64 skeleton tokens.
-        (Preset::SpealKitti, 270_694_464),
-        (Preset::GeoTransformerKittiSmall, 93_821_504),
-        (Preset::GeoTransformer3DMatchSmall, 81_240_640),
-        (Preset::SpealKittiSmall, 96_233_600),
+        // + transformer 14 363 904 + matching 1 745 408 + registration 2 723 328.
+        (Preset::GeoTransformerKitti, 261_964_672),
+        (Preset::GeoTransformer3DMatch, 258_044_288),
+        // + SEM 4 139 968; transformer 20 425 280 with 64 skeleton tokens.
+        (Preset::SpealKitti, 272_168_000),
+        (Preset::GeoTransformerKittiSmall, 94_206_016),
+        (Preset::GeoTransformer3DMatchSmall, 81_625_152),
+        (Preset::SpealKittiSmall, 97_487_488),
     ];
     for &(p, bytes) in pinned {
         assert_eq!(workspace_bytes(&p.config(), &CAP), bytes, "{}", p.name());
     }
-    assert_eq!(KITTI_BYTES, 261_458_816);
+    assert_eq!(KITTI_BYTES, 261_964_672);
     // A LiDAR-style capacity with per-level caps.
     let lidar = Capacity::for_points(20_000)
         .with_level(1, 8_000)
@@ -33,7 +33,7 @@ fn preset_workspace_bytes_are_pinned() {
         .with_level(4, 500);
     assert_eq!(
         workspace_bytes(&ModelConfig::geotransformer_kitti(), &lidar),
-        198_825_024
+        199_330_880
     );
 }
 

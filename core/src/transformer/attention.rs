@@ -16,10 +16,11 @@ use crate::linalg::{MatMut, MatRef, gemm};
 use crate::model::layers::Linear;
 use crate::nn::{axpy, layer_norm, relu, softmax_fast};
 use crate::tensor::TensorView;
+use crate::transformer::basis::LowRank;
 use crate::transformer::embedding::{Embedder, TokenGeometry};
 use crate::transformer::params::AttentionLayer;
 use crate::transformer::skeletal::{add_angle_scores, angle_histogram, rotate};
-use crate::transformer::tables::{RowScores, Table};
+use crate::transformer::tables::{DistanceScores, RowScores, Table};
 
 /// Query rows of one cross-attention block.
 pub const CROSS_BLOCK: usize = 64;
@@ -47,7 +48,8 @@ pub struct AttentionBuffers<'w> {
     /// probabilities of a block of rows (`CROSS_BLOCK × H × L`); a cross block
     /// (`CROSS_BLOCK × L`).
     pub scores: &'w mut [f32],
-    /// Folded queries of one row: `W_pᵀ q_h`, `W_sᵀ q_h` (`2 × H × d`).
+    /// Folded queries `W_pᵀ q_h` of a block of rows, then `W_sᵀ q_h` of one row (exact
+    /// mode), `(CROSS_BLOCK + 1) × H × d`.
     pub fold: &'w mut [f32],
     /// `proj_p`, `proj_s` and the skeleton distance projection widened from f16, the
     /// composite `W_s·A`, the projection's bias (`4 d² + d`).
@@ -60,6 +62,12 @@ pub struct AttentionBuffers<'w> {
     /// Scalar angle tables of a block of rows (`CROSS_BLOCK × ANGLE_TABLE_ENTRIES × H`,
     /// likewise).
     pub skel_tables: &'w mut [f32],
+    /// Rank-`m` products of a block of rows (`CROSS_BLOCK × H × BASIS_MAX`, likewise).
+    pub skel_basis: &'w mut [f32],
+    /// `C_d up_h` of a block of rows (`CROSS_BLOCK × H × BASIS_MAX`, tabulated mode).
+    pub dist_fold: &'w mut [f32],
+    /// Scalar distance tables of one row (`H × DISTANCE_TABLE_ENTRIES`, tabulated mode).
+    pub dist_row: &'w mut [f32],
     /// f16 widening block of the linear layers.
     pub widen: &'w mut [f32],
 }
@@ -167,6 +175,29 @@ fn fold_query(q: &[f32], w: &[f32], dims: Dims, out: &mut [f32]) {
     }
 }
 
+/// [`fold_query`] for the block of `rows` query rows from `b0`, as one product per head:
+/// `out[row·H·d + h·d..][..d] = W_hᵀ q_{b0+row, h}`.
+fn fold_block(
+    q: &[f32],
+    w: &[f32],
+    dims: Dims,
+    b0: usize,
+    rows: usize,
+    out: &mut [f32],
+) -> Result<()> {
+    let (d, dh, heads) = (dims.d, dims.dh(), dims.heads);
+    for h in 0..heads {
+        let qh = q.get(b0 * d + h * dh..).ok_or(Error::Internal)?;
+        let qh = MatRef::new(qh, rows, dh, d, 1).ok_or(Error::Internal)?;
+        let wh = w.get(h * dh * d..).ok_or(Error::Internal)?;
+        let wh = MatRef::new(wh, dh, d, d, 1).ok_or(Error::Internal)?;
+        let o = out.get_mut(h * d..).ok_or(Error::Internal)?;
+        let mut o = MatMut::new(o, rows, d, heads * d, 1).ok_or(Error::Internal)?;
+        gemm_into(qh, wh, 0.0, &mut o)?;
+    }
+    Ok(())
+}
+
 /// One skeleton-aware geometric self-attention layer on one cloud (spec §3.3; facts §4.3 when
 /// the skeleton branch is off). `x` (`L × d`) is updated in place; with a skeleton, `e_prime`
 /// receives the layer's positional encoding `E′`.
@@ -220,6 +251,8 @@ pub fn self_layer(
             let pe = geo.rho_pe.get(..l * d).ok_or(Error::Internal)?;
             Some(Separable {
                 table,
+                angle: emb.skeleton_angle_basis(),
+                rho: geo.rho_basis,
                 a,
                 bias: bias.get(..d).ok_or(Error::Internal)?,
                 composite: &c_buf[..d * d],
@@ -239,6 +272,7 @@ pub fn self_layer(
         wp,
         ws,
         separable,
+        dist: emb.distance_basis(),
     };
     let s = if ws.is_some() && rows.separable.is_none() {
         Some(b.row_skeleton.get_mut(..l * d).ok_or(Error::Internal)?)
@@ -253,7 +287,10 @@ pub fn self_layer(
             .scores
             .get_mut(..(1 + CROSS_BLOCK) * l * heads)
             .ok_or(Error::Internal)?,
-        fold: b.fold.get_mut(..2 * heads * d).ok_or(Error::Internal)?,
+        fold: b
+            .fold
+            .get_mut(..(CROSS_BLOCK + 1) * heads * d)
+            .ok_or(Error::Internal)?,
         attn: b.attn.get_mut(..l * d).ok_or(Error::Internal)?,
         e_prime: match e_prime {
             Some(e) => Some(e.get_mut(..l * d).ok_or(Error::Internal)?),
@@ -271,6 +308,9 @@ pub fn self_layer(
             .skel_tables
             .get_mut(..CROSS_BLOCK * n_a * heads)
             .ok_or(Error::Internal)?,
+        skel_basis: &mut *b.skel_basis,
+        dist_fold: &mut *b.dist_fold,
+        dist_row: &mut *b.dist_row,
     };
     self_rows(&rows, geo, emb, &mut rb)?;
     output_block(layer, dims, l, &b.attn[..l * d], x, b.z, b.hidden, b.widen)
@@ -285,6 +325,10 @@ const fn on(gate: usize, n: usize) -> usize {
 struct Separable<'a> {
     /// The skeleton angle table `T^s_a`.
     table: Table<'a>,
+    /// Its rank-`m` form, when it has one (module `basis`).
+    angle: Option<LowRank<'a>>,
+    /// The rank-`m` form of the `PE(ρ_j)` rows, when they have one.
+    rho: Option<LowRank<'a>>,
     /// `A`, the skeleton distance projection (`d × d`, out × in).
     a: &'a [f32],
     /// Its bias `b`.
@@ -306,6 +350,8 @@ struct SelfRows<'a> {
     wp: &'a [f32],
     ws: Option<&'a [f32]>,
     separable: Option<Separable<'a>>,
+    /// The GSE distance table in rank-`m` form (`ℓ` transposed), when it has one.
+    dist: Option<LowRank<'a>>,
 }
 
 /// Scratch and outputs of the self-attention row loop.
@@ -316,7 +362,7 @@ struct RowBuffers<'b> {
     s: Option<&'b mut [f32]>,
     /// Key-major scores of one row, head-major probabilities, key scores of a block.
     scores: &'b mut [f32],
-    /// Folded queries `W_p,hᵀ q_h`, `W_s,hᵀ q_h` of one row.
+    /// Folded queries `W_p,hᵀ q_h` of a block of rows, `W_s,hᵀ q_h` of one row.
     fold: &'b mut [f32],
     /// Attention output.
     attn: &'b mut [f32],
@@ -328,6 +374,12 @@ struct RowBuffers<'b> {
     skel_z: &'b mut [f32],
     /// Per-query scalar angle tables, then angle histograms, of a block of rows.
     skel_tables: &'b mut [f32],
+    /// Rank-`m` products of a block of rows (`CROSS_BLOCK × H × BASIS_MAX`).
+    skel_basis: &'b mut [f32],
+    /// `C_d up_h` of a block of rows.
+    dist_fold: &'b mut [f32],
+    /// Scalar distance tables of one row.
+    dist_row: &'b mut [f32],
 }
 
 /// The query-row loop of [`self_layer`], compiled for the host's widest vector unit (the
@@ -377,7 +429,7 @@ fn self_rows_generic(
     let dh = r.dims.dh();
     let l = r.l;
     let hd = heads * d;
-    let (up, us) = b.fold.split_at_mut(hd);
+    let (up_block, us) = b.fold.split_at_mut(CROSS_BLOCK * hd);
     let (scores, rest) = b.scores.split_at_mut(l * heads);
     let key_scores = &mut rest[..CROSS_BLOCK * l * heads];
     let sc = emb.scales();
@@ -395,48 +447,109 @@ fn self_rows_generic(
                 .ok_or(Error::Internal)?;
             gemm_into(qh, kh, 0.0, &mut c)?;
         }
+        fold_block(r.q, r.wp, r.dims, b0, rows, up_block)?;
+        if let Some(lr) = &r.dist {
+            // v_h = C_d up_h for the block: the distance term's scalar tables (tables.rs).
+            let rh = rows * heads;
+            let m = lr.m;
+            let u = MatRef::row_major(&up_block[..rh * d], rh, d).ok_or(Error::Internal)?;
+            let nodes = MatRef::row_major(lr.nodes, m, d).ok_or(Error::Internal)?;
+            let v = b.dist_fold.get_mut(..rh * m).ok_or(Error::Internal)?;
+            let mut v = MatMut::row_major(v, rh, m).ok_or(Error::Internal)?;
+            gemm_into(u, nodes.t(), 0.0, &mut v)?;
+        }
         if let (Some(sp), Some(ws)) = (&r.separable, r.ws) {
             // Distance terms z_h·PE(ρ_j) and the queries' scalar angle tables, per block.
+            fold_block(r.q, ws, r.dims, b0, rows, b.skel_fold)?;
+            fold_block(r.q, sp.composite, r.dims, b0, rows, b.skel_z)?;
             for row in 0..rows {
                 let i = b0 + row;
-                let qi = &r.q[i * d..(i + 1) * d];
-                fold_query(qi, ws, r.dims, &mut b.skel_fold[row * hd..(row + 1) * hd]);
-                let z = &mut b.skel_z[row * hd..(row + 1) * hd];
-                fold_query(qi, sp.composite, r.dims, z);
                 let pe_i = &sp.pe[i * d..(i + 1) * d];
-                for zh in z.chunks_exact_mut(d) {
+                for zh in b.skel_z[row * hd..(row + 1) * hd].chunks_exact_mut(d) {
                     rotate(pe_i, zh);
                 }
             }
-            let pe_t = MatRef::row_major(sp.pe, l, d).ok_or(Error::Internal)?.t();
-            let table = MatRef::row_major(sp.table.data(), n_a, d)
-                .ok_or(Error::Internal)?
-                .t();
             // Rows (row, h) throughout: one product for all heads of the block.
             let rh = rows * heads;
             let z = MatRef::row_major(&b.skel_z[..rh * d], rh, d).ok_or(Error::Internal)?;
             let mut c =
                 MatMut::row_major(&mut key_scores[..rh * l], rh, l).ok_or(Error::Internal)?;
-            gemm_into(z, pe_t, 1.0, &mut c)?;
-            for h in 0..heads {
-                let u =
-                    MatRef::new(&b.skel_fold[h * d..], rows, d, hd, 1).ok_or(Error::Internal)?;
-                let mut f = MatMut::new(&mut b.skel_tables[h..], rows, n_a, n_a * heads, heads)
-                    .ok_or(Error::Internal)?;
-                gemm_into(u, table, 0.0, &mut f)?;
+            match &sp.rho {
+                // z·PE(ρ_j) = (z·C_ρᵀ)·ℓ(ρ_j).
+                Some(lr) => {
+                    let m = lr.m;
+                    let nodes = MatRef::row_major(lr.nodes, m, d).ok_or(Error::Internal)?;
+                    let zb = b.skel_basis.get_mut(..rh * m).ok_or(Error::Internal)?;
+                    let mut zm = MatMut::row_major(zb, rh, m).ok_or(Error::Internal)?;
+                    gemm_into(z, nodes.t(), 0.0, &mut zm)?;
+                    let zb =
+                        MatRef::row_major(&b.skel_basis[..rh * m], rh, m).ok_or(Error::Internal)?;
+                    let phi = MatRef::row_major(lr.phi, l, m).ok_or(Error::Internal)?;
+                    gemm_into(zb, phi.t(), 1.0, &mut c)?;
+                }
+                None => {
+                    let pe_t = MatRef::row_major(sp.pe, l, d).ok_or(Error::Internal)?.t();
+                    gemm_into(z, pe_t, 1.0, &mut c)?;
+                }
+            }
+            match &sp.angle {
+                // f_h(t) = us_h·T[t] = (C_a us_h)·ℓ(x_t).
+                Some(lr) => {
+                    let m = lr.m;
+                    let u =
+                        MatRef::row_major(&b.skel_fold[..rh * d], rh, d).ok_or(Error::Internal)?;
+                    let nodes = MatRef::row_major(lr.nodes, m, d).ok_or(Error::Internal)?;
+                    let ub = b.skel_basis.get_mut(..rh * m).ok_or(Error::Internal)?;
+                    let mut um = MatMut::row_major(ub, rh, m).ok_or(Error::Internal)?;
+                    gemm_into(u, nodes.t(), 0.0, &mut um)?;
+                    let phi = MatRef::row_major(lr.phi, n_a, m).ok_or(Error::Internal)?;
+                    for h in 0..heads {
+                        let uh = MatRef::new(&b.skel_basis[h * m..], rows, m, heads * m, 1)
+                            .ok_or(Error::Internal)?;
+                        let mut f =
+                            MatMut::new(&mut b.skel_tables[h..], rows, n_a, n_a * heads, heads)
+                                .ok_or(Error::Internal)?;
+                        gemm_into(uh, phi.t(), 0.0, &mut f)?;
+                    }
+                }
+                None => {
+                    let table = MatRef::row_major(sp.table.data(), n_a, d)
+                        .ok_or(Error::Internal)?
+                        .t();
+                    for h in 0..heads {
+                        let u = MatRef::new(&b.skel_fold[h * d..], rows, d, hd, 1)
+                            .ok_or(Error::Internal)?;
+                        let mut f =
+                            MatMut::new(&mut b.skel_tables[h..], rows, n_a, n_a * heads, heads)
+                                .ok_or(Error::Internal)?;
+                        gemm_into(u, table, 0.0, &mut f)?;
+                    }
+                }
             }
         }
         for row in 0..rows {
             let i = b0 + row;
             let qi = &r.q[i * d..(i + 1) * d];
             scores.fill(0.0);
-            fold_query(qi, r.wp, r.dims, up);
+            let up = &up_block[row * hd..(row + 1) * hd];
             let exact_skeleton = r.ws.is_some() && r.separable.is_none();
             if let (Some(ws), true) = (r.ws, exact_skeleton) {
                 fold_query(qi, ws, r.dims, us);
             }
+            let dist = match &r.dist {
+                Some(lr) => Some(DistanceScores {
+                    m: lr.m,
+                    v: b.dist_fold
+                        .get(row * heads * lr.m..(row + 1) * heads * lr.m)
+                        .ok_or(Error::Internal)?,
+                    phi_t: lr.phi,
+                    f: &mut *b.dist_row,
+                }),
+                None => None,
+            };
             let mut rs = RowScores {
                 up,
+                dist,
                 us: if exact_skeleton { Some(&*us) } else { None },
                 heads,
                 scores: &mut *scores,
@@ -483,19 +596,60 @@ fn self_rows_generic(
             // E′ of the block: the histograms times the angle table, then the distance part
             // A_h·M(a_i)·Σ_j a_hij PE(ρ_j) + b.
             let rh = rows * heads;
-            for h in 0..heads {
-                let hist = MatRef::new(&b.skel_tables[h..], rows, n_a, n_a * heads, heads)
-                    .ok_or(Error::Internal)?;
-                let th = MatRef::new(&sp.table.data()[h * dh..], n_a, dh, d, 1)
-                    .ok_or(Error::Internal)?;
-                let mut out = MatMut::new(&mut ep[b0 * d + h * dh..], rows, dh, d, 1)
-                    .ok_or(Error::Internal)?;
-                gemm_into(hist, th, 0.0, &mut out)?;
+            match &sp.angle {
+                // hist_h·T = (hist_h·Φ_a)·C_a.
+                Some(lr) => {
+                    let m = lr.m;
+                    let phi = MatRef::row_major(lr.phi, n_a, m).ok_or(Error::Internal)?;
+                    for h in 0..heads {
+                        let hist = MatRef::new(&b.skel_tables[h..], rows, n_a, n_a * heads, heads)
+                            .ok_or(Error::Internal)?;
+                        let w = b.skel_basis.get_mut(h * m..).ok_or(Error::Internal)?;
+                        let mut w = MatMut::new(w, rows, m, heads * m, 1).ok_or(Error::Internal)?;
+                        gemm_into(hist, phi, 0.0, &mut w)?;
+                    }
+                    for h in 0..heads {
+                        let w = MatRef::new(&b.skel_basis[h * m..], rows, m, heads * m, 1)
+                            .ok_or(Error::Internal)?;
+                        let ch =
+                            MatRef::new(&lr.nodes[h * dh..], m, dh, d, 1).ok_or(Error::Internal)?;
+                        let mut out = MatMut::new(&mut ep[b0 * d + h * dh..], rows, dh, d, 1)
+                            .ok_or(Error::Internal)?;
+                        gemm_into(w, ch, 0.0, &mut out)?;
+                    }
+                }
+                None => {
+                    for h in 0..heads {
+                        let hist = MatRef::new(&b.skel_tables[h..], rows, n_a, n_a * heads, heads)
+                            .ok_or(Error::Internal)?;
+                        let th = MatRef::new(&sp.table.data()[h * dh..], n_a, dh, d, 1)
+                            .ok_or(Error::Internal)?;
+                        let mut out = MatMut::new(&mut ep[b0 * d + h * dh..], rows, dh, d, 1)
+                            .ok_or(Error::Internal)?;
+                        gemm_into(hist, th, 0.0, &mut out)?;
+                    }
+                }
             }
-            let pe = MatRef::row_major(sp.pe, l, d).ok_or(Error::Internal)?;
             let p = MatRef::row_major(&key_scores[..rh * l], rh, l).ok_or(Error::Internal)?;
             let mut y = MatMut::row_major(&mut b.skel_z[..rh * d], rh, d).ok_or(Error::Internal)?;
-            gemm_into(p, pe, 0.0, &mut y)?;
+            match &sp.rho {
+                // Σ_j a_j PE(ρ_j) = (Σ_j a_j ℓ(ρ_j))·C_ρ.
+                Some(lr) => {
+                    let m = lr.m;
+                    let phi = MatRef::row_major(lr.phi, l, m).ok_or(Error::Internal)?;
+                    let pb = b.skel_basis.get_mut(..rh * m).ok_or(Error::Internal)?;
+                    let mut pm = MatMut::row_major(pb, rh, m).ok_or(Error::Internal)?;
+                    gemm_into(p, phi, 0.0, &mut pm)?;
+                    let pb =
+                        MatRef::row_major(&b.skel_basis[..rh * m], rh, m).ok_or(Error::Internal)?;
+                    let nodes = MatRef::row_major(lr.nodes, m, d).ok_or(Error::Internal)?;
+                    gemm_into(pb, nodes, 0.0, &mut y)?;
+                }
+                None => {
+                    let pe = MatRef::row_major(sp.pe, l, d).ok_or(Error::Internal)?;
+                    gemm_into(p, pe, 0.0, &mut y)?;
+                }
+            }
             for row in 0..rows {
                 let pe_i = &sp.pe[(b0 + row) * d..(b0 + row + 1) * d];
                 for y in b.skel_z[row * hd..(row + 1) * hd].chunks_exact_mut(d) {

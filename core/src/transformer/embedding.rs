@@ -16,10 +16,16 @@
 //!   terms never form per-pair rows at all ([`crate::transformer::skeletal`]): the distance
 //!   difference is evaluated exactly through the separable form of `PE(ρ_i − ρ_j)`, the angles
 //!   through per-query scalar tables.
+//! * **Rank-`m` forms** ([`crate::transformer::basis`]). Over a bounded range, `PE(x)` is
+//!   reproduced by Lagrange interpolation on `m` Chebyshev nodes (truncation ≤ 1e-8 per
+//!   channel), so products with tabulated rows or `PE(ρ_j)` rows factor into rank-`m`
+//!   products when `m ≤ d / 2`: the GSE distance term becomes per-query scalar tables
+//!   (`up_h·T_d[t]`), and the skeleton terms' products with `PE(ρ_j)` and `T^s_a` shrink from
+//!   `d` to `m` inner terms. Ranges that need more nodes keep the full products.
 //!
 //! Measured error of the tabulated mode: ≤ 2.8e-5 on the structure embedding of the golden cases;
 //! over every transformer output 1.13e-6 from the official outputs (the exact mode: 1.07e-6),
-//! and on the final features 4.5e-8 (N_s = 0) / 7.5e-8 (N_s = 64) from the exact mode on the
+//! and on the final features 4.5e-8 (N_s = 0) / 6.7e-8 (N_s = 64) from the exact mode on the
 //! full KITTI layout of the benchmark (`benches/transformer.rs`). The property tests hold both modes to 1e-4 against the
 //! reference on random layouts, clouds up to 150 m across and duplicated points.
 
@@ -29,6 +35,7 @@ use crate::input::Point;
 use crate::linalg::dense::linear;
 use crate::linalg::{MatMut, MatRef, gemm};
 use crate::model::layers::Linear;
+use crate::transformer::basis::{BASIS_MAX, Basis, LowRank, nodes_needed};
 use crate::transformer::geometry::{
     angle, angle_factor, angle_fast, angle_neighbors, expanded_distance, positional_encoding,
     skeleton_neighbors, sq_norms, sub,
@@ -73,6 +80,9 @@ pub struct TokenGeometry<'w> {
     /// `PE(ρ_j / σ^s_d)` per token, `L × d` (skeleton models; empty otherwise): the factors of
     /// the separable skeleton distance term ([`crate::transformer::skeletal`]).
     pub rho_pe: &'w [f32],
+    /// The same rows in rank-`m` form ([`crate::transformer::basis`]): `ℓ(ρ_j / σ^s_d)` per
+    /// token and `PE` at the nodes, when `m ≤ d / 2` nodes span the cloud's `ρ` range.
+    pub rho_basis: Option<LowRank<'w>>,
 }
 
 /// Buffers of [`TokenGeometry::build`].
@@ -145,7 +155,26 @@ impl<'w> TokenGeometry<'w> {
             skel_knn: skel,
             rho,
             rho_pe,
+            rho_basis: None,
         })
+    }
+
+    /// Adds the rank-`m` form of the `PE(ρ_j / σ^s_d)` rows (skeleton models; `phi` holds
+    /// `L × BASIS_MAX` floats, `nodes` `BASIS_MAX × d`). Left out when the cloud's `ρ` range
+    /// needs more than `d / 2` nodes.
+    pub fn factor_rho(
+        &mut self,
+        config: &ModelConfig,
+        div_term: &[f32],
+        phi: &'w mut [f32],
+        nodes: &'w mut [f32],
+    ) -> Result<()> {
+        self.rho_basis = if config.has_skeleton() {
+            low_rank_rho(self.rho, config.skeleton.sigma_d, div_term, phi, nodes)?
+        } else {
+            None
+        };
+        Ok(())
     }
 
     /// Number of tokens L.
@@ -172,6 +201,45 @@ impl<'w> TokenGeometry<'w> {
         let d = sub(&hi, &lo);
         libm::sqrtf(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
     }
+}
+
+/// Largest frequency of `div_term`.
+fn max_frequency(div_term: &[f32]) -> f32 {
+    div_term.iter().fold(0.0f32, |a, &w| a.max(w.abs()))
+}
+
+/// The rank-`m` form of the `PE(ρ_j / σ)` rows (spec §3.2, [`crate::transformer::basis`]), or
+/// `None` when the range needs more than `d / 2` nodes (the full rows are then cheaper).
+fn low_rank_rho<'w>(
+    rho: &[f32],
+    sigma: f32,
+    div_term: &[f32],
+    phi: &'w mut [f32],
+    nodes: &'w mut [f32],
+) -> Result<Option<LowRank<'w>>> {
+    let d = 2 * div_term.len();
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    for &r in rho {
+        let x = r / sigma;
+        lo = lo.min(x);
+        hi = hi.max(x);
+    }
+    if rho.is_empty() || !(lo.is_finite() && hi.is_finite()) {
+        return Ok(None);
+    }
+    let Some(m) = nodes_needed(max_frequency(div_term), lo, hi, d / 2) else {
+        return Ok(None);
+    };
+    let basis = Basis::new(lo, hi, m).ok_or(Error::Internal)?;
+    let phi = phi.get_mut(..rho.len() * m).ok_or(Error::Internal)?;
+    for (row, &r) in phi.chunks_exact_mut(m).zip(rho) {
+        basis.eval(r / sigma, row);
+    }
+    let nodes = nodes.get_mut(..m * d).ok_or(Error::Internal)?;
+    for (n, row) in nodes.chunks_exact_mut(d).enumerate() {
+        positional_encoding(basis.node(n), div_term, row);
+    }
+    Ok(Some(LowRank { m, phi, nodes }))
 }
 
 /// Scalar parameters of the embeddings.
@@ -403,6 +471,8 @@ pub struct Embedder<'a, 'w> {
     div_term: &'w [f32],
     weights: &'a TransformerWeights<'a>,
     tables: Option<Tables<'w>>,
+    skel_basis: Option<LowRank<'w>>,
+    dist_basis: Option<LowRank<'w>>,
     scalars: &'w mut [f32],
     exact: ExactBuffers<'w>,
     widen: &'w mut [f32],
@@ -433,6 +503,42 @@ pub const fn table_elems(config: &ModelConfig) -> usize {
     } else {
         per * d
     }
+}
+
+/// The rank-`m` form of `table` (`proj(PE(x))` on its grid, [`crate::transformer::basis`]),
+/// or `None` when its range needs more than `d / 2` nodes. `chunk` is scratch of
+/// `BASIS_MAX × d`; with `transposed`, `phi` is stored `m × entries`.
+fn low_rank_table<'w>(
+    table: &Table<'_>,
+    div_term: &[f32],
+    proj: &Linear<'_>,
+    chunk: &mut [f32],
+    widen: &mut [f32],
+    store: &'w mut [f32],
+    transposed: bool,
+) -> Result<Option<LowRank<'w>>> {
+    let d = 2 * div_term.len();
+    let n = table.entries();
+    let (lo, hi) = (table.grid(0), table.grid(n - 1));
+    let Some(m) = nodes_needed(max_frequency(div_term), lo, hi, d / 2) else {
+        return Ok(None);
+    };
+    let basis = Basis::new(lo, hi, m).ok_or(Error::Internal)?;
+    let (phi, rest) = store.split_at_mut_checked(n * m).ok_or(Error::Internal)?;
+    let mut l = [0.0f32; BASIS_MAX];
+    for t in 0..n {
+        basis.eval(table.grid(t), &mut l);
+        for (k, &v) in l[..m].iter().enumerate() {
+            phi[if transposed { k * n + t } else { t * m + k }] = v;
+        }
+    }
+    let pe = chunk.get_mut(..m * d).ok_or(Error::Internal)?;
+    for (k, row) in pe.chunks_exact_mut(d).enumerate() {
+        positional_encoding(basis.node(k), div_term, row);
+    }
+    let nodes = rest.get_mut(..m * d).ok_or(Error::Internal)?;
+    linear(pe, m, d, &proj.weight, &proj.bias, d, nodes, widen)?;
+    Ok(Some(LowRank { m, phi, nodes }))
 }
 
 /// Widens the embedding's `div_term` into `out` (`d / 2` floats) and returns it.
@@ -541,6 +647,8 @@ impl<'a, 'w> Embedder<'a, 'w> {
             div_term: div,
             weights,
             tables,
+            skel_basis: None,
+            dist_basis: None,
             scalars,
             exact,
             widen,
@@ -639,6 +747,66 @@ impl<'a, 'w> Embedder<'a, 'w> {
     pub(crate) fn skeleton_angle_table(&self) -> Option<Table<'w>> {
         match self.mode {
             EmbeddingMode::Tabulated => self.tables.and_then(|t| t.skel),
+            EmbeddingMode::Exact => None,
+        }
+    }
+
+    /// Adds the rank-`m` form of the skeleton angle table (tabulated mode, skeleton models;
+    /// `store` holds `(ANGLE_TABLE_ENTRIES + d) × BASIS_MAX` floats). Left out when its range
+    /// needs more than `d / 2` nodes.
+    pub fn factor_skeleton_angles(&mut self, store: &'w mut [f32]) -> Result<()> {
+        let (Some(table), Some(se)) = (
+            self.skeleton_angle_table(),
+            &self.weights.skeleton_embedding,
+        ) else {
+            return Ok(());
+        };
+        self.skel_basis = low_rank_table(
+            &table,
+            self.div_term,
+            &se.proj_a,
+            self.exact.pe,
+            self.widen,
+            store,
+            false,
+        )?;
+        Ok(())
+    }
+
+    /// Adds the rank-`m` form of the GSE distance table (tabulated mode; `store` holds
+    /// `(DISTANCE_TABLE_ENTRIES + d) × BASIS_MAX` floats), with `ℓ` stored transposed
+    /// (`m × entries`, [`crate::transformer::tables::DistanceScores`]). Left out when its
+    /// range needs more than `d / 2` nodes.
+    pub fn factor_distances(&mut self, store: &'w mut [f32]) -> Result<()> {
+        let Some(t) = self.tables else {
+            return Ok(());
+        };
+        self.dist_basis = low_rank_table(
+            &t.dist,
+            self.div_term,
+            &self.weights.embedding.proj_d,
+            self.exact.pe,
+            self.widen,
+            store,
+            true,
+        )?;
+        Ok(())
+    }
+
+    /// The rank-`m` form of the GSE distance table (`ℓ` transposed), when it has one.
+    pub(crate) fn distance_basis(&self) -> Option<LowRank<'w>> {
+        match self.mode {
+            EmbeddingMode::Tabulated => self.dist_basis,
+            EmbeddingMode::Exact => None,
+        }
+    }
+
+    /// The rank-`m` form of [`Embedder::skeleton_angle_table`] when `m ≤ d / 2` nodes span
+    /// its range: `ℓ` at every grid entry (`entries × m`) and the projected encoding at the
+    /// nodes (`m × d`).
+    pub(crate) fn skeleton_angle_basis(&self) -> Option<LowRank<'w>> {
+        match self.mode {
+            EmbeddingMode::Tabulated => self.skel_basis,
             EmbeddingMode::Exact => None,
         }
     }

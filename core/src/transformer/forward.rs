@@ -148,13 +148,23 @@ pub fn forward<'w>(
         skel_fold: take_f32(carver)?,
         skel_z: take_f32(carver)?,
         skel_tables: take_f32(carver)?,
+        skel_basis: &mut [],
+        dist_fold: &mut [],
+        dist_row: &mut [],
         widen: &mut [],
     };
+    let skel_angle_basis = take_f32(carver)?;
+    ab.skel_basis = take_f32(carver)?;
+    let dist_basis = take_f32(carver)?;
+    ab.dist_fold = take_f32(carver)?;
+    ab.dist_row = take_f32(carver)?;
     let sq = take_f32(carver)?;
     let angle_knn: &'w mut [u32] = bytemuck::cast_slice_mut(take_f32(carver)?);
     let skel_knn: &'w mut [u32] = bytemuck::cast_slice_mut(take_f32(carver)?);
     let rho = take_f32(carver)?;
     let rho_pe = take_f32(carver)?;
+    let rho_basis = take_f32(carver)?;
+    let rho_nodes = take_f32(carver)?;
     let sel_idx: &'w mut [u32] = bytemuck::cast_slice_mut(take_f32(carver)?);
     let sel_keys = take_f32(carver)?;
     let div_term: &'w [f32] = widen_div_term(weights, d, take_f32(carver)?)?;
@@ -227,7 +237,9 @@ pub fn forward<'w>(
     let (sk_r, sk_s) = skel_knn.split_at_mut(lcap * ks);
     let (rho_r, rho_s) = rho.split_at_mut(lcap);
     let (pe_r, pe_s) = rho_pe.split_at_mut(rho_pe.len() / 2);
-    let geo_ref = TokenGeometry::build(
+    let (rb_r, rb_s) = rho_basis.split_at_mut(rho_basis.len() / 2);
+    let (rn_r, rn_s) = rho_nodes.split_at_mut(rho_nodes.len() / 2);
+    let mut geo_ref = TokenGeometry::build(
         config,
         tok_views[0],
         clouds[0].points.len(),
@@ -241,7 +253,7 @@ pub fn forward<'w>(
         },
         (&mut *sel_idx, &mut *sel_keys),
     )?;
-    let geo_src = TokenGeometry::build(
+    let mut geo_src = TokenGeometry::build(
         config,
         tok_views[1],
         clouds[1].points.len(),
@@ -255,6 +267,8 @@ pub fn forward<'w>(
         },
         (sel_idx, sel_keys),
     )?;
+    geo_ref.factor_rho(config, div_term, rb_r, rn_r)?;
+    geo_src.factor_rho(config, div_term, rb_s, rn_s)?;
     let (widen_emb, widen_att) = widen.split_at_mut(widen.len() / 2);
     let mut emb = Embedder::new(
         config,
@@ -269,6 +283,8 @@ pub fn forward<'w>(
             widen: widen_emb,
         },
     )?;
+    emb.factor_skeleton_angles(skel_angle_basis)?;
+    emb.factor_distances(dist_basis)?;
     ab.widen = widen_att;
 
     // Blocks.

@@ -6,6 +6,7 @@
 //! `out_proj` and L2 normalisation. With `num_skeleton = 0` it is GeoTransformer's transformer.
 
 pub mod attention;
+pub mod basis;
 pub mod embedding;
 pub mod forward;
 pub mod geometry;

@@ -5,7 +5,10 @@
 use crate::backbone::plan::WIDEN_COLS;
 use crate::config::ModelConfig;
 use crate::transformer::attention::CROSS_BLOCK;
-use crate::transformer::embedding::{ANGLE_TABLE_ENTRIES, scalar_stride, table_elems};
+use crate::transformer::basis::BASIS_MAX;
+use crate::transformer::embedding::{
+    ANGLE_TABLE_ENTRIES, DISTANCE_TABLE_ENTRIES, scalar_stride, table_elems,
+};
 use crate::transformer::tables::TABLE_CHUNK;
 use crate::workspace::{Capacity, Region};
 
@@ -34,7 +37,7 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
     let k = t.angle_k as usize;
     let skel = c.skeleton.num_skeleton > 0;
     let ks = if skel { c.skeleton.k_s as usize } else { 0 };
-    let list: [(&'static str, usize); 32] = [
+    let list: [(&'static str, usize); 39] = [
         ("transformer.tokens", 2 * l * 3 * F32),
         ("transformer.x", 2 * l * d * F32),
         ("transformer.pos_enc", on(skel, 2 * l * d * F32)),
@@ -50,7 +53,7 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
             "transformer.scores",
             max((1 + CROSS_BLOCK) * l * h, CROSS_BLOCK * l) * F32,
         ),
-        ("transformer.fold", 2 * h * d * F32),
+        ("transformer.fold", (CROSS_BLOCK + 1) * h * d * F32),
         ("transformer.layer_weights", (4 * d * d + d) * F32),
         ("transformer.skel_fold", on(skel, CROSS_BLOCK * h * d * F32)),
         ("transformer.skel_z", on(skel, CROSS_BLOCK * h * d * F32)),
@@ -58,11 +61,33 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
             "transformer.skel_tables",
             on(skel, CROSS_BLOCK * ANGLE_TABLE_ENTRIES * h * F32),
         ),
+        (
+            "transformer.skel_angle_basis",
+            on(skel, (ANGLE_TABLE_ENTRIES + d) * BASIS_MAX * F32),
+        ),
+        (
+            "transformer.skel_basis_block",
+            on(skel, CROSS_BLOCK * h * BASIS_MAX * F32),
+        ),
+        (
+            "transformer.dist_basis",
+            (DISTANCE_TABLE_ENTRIES + d) * BASIS_MAX * F32,
+        ),
+        ("transformer.dist_fold", CROSS_BLOCK * h * BASIS_MAX * F32),
+        ("transformer.dist_row", h * DISTANCE_TABLE_ENTRIES * F32),
         ("transformer.geometry.sq", 2 * l * F32),
         ("transformer.geometry.angle_knn", 2 * l * k * 4),
         ("transformer.geometry.skel_knn", 2 * l * ks * 4),
         ("transformer.geometry.rho", 2 * l * F32),
         ("transformer.geometry.rho_pe", on(skel, 2 * l * d * F32)),
+        (
+            "transformer.geometry.rho_basis",
+            on(skel, 2 * l * BASIS_MAX * F32),
+        ),
+        (
+            "transformer.geometry.rho_nodes",
+            on(skel, 2 * BASIS_MAX * d * F32),
+        ),
         ("transformer.select.indices", max(k + 1, ks) * 4),
         ("transformer.select.keys", max(k + 1, ks) * F32),
         ("transformer.div_term", d / 2 * F32),

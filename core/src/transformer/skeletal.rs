@@ -46,11 +46,40 @@ pub(crate) fn add_angle_scores(
     scores: &mut [f32],
 ) {
     match heads {
-        1 => angle_scores_body(table, f, sc, scalars, 1, scores),
-        2 => angle_scores_body(table, f, sc, scalars, 2, scores),
-        4 => angle_scores_body(table, f, sc, scalars, 4, scores),
-        8 => angle_scores_body(table, f, sc, scalars, 8, scores),
+        1 => angle_scores_heads::<1>(table, f, sc, scalars, scores),
+        2 => angle_scores_heads::<2>(table, f, sc, scalars, scores),
+        4 => angle_scores_heads::<4>(table, f, sc, scalars, scores),
+        8 => angle_scores_heads::<8>(table, f, sc, scalars, scores),
         h => angle_scores_body(table, f, sc, scalars, h, scores),
+    }
+}
+
+/// [`add_angle_scores`] for a fixed head count: each key's `k_s` lookups are summed in
+/// registers before they join the scores.
+#[inline(always)]
+fn angle_scores_heads<const H: usize>(
+    table: &Table<'_>,
+    f: &[f32],
+    sc: &Scales,
+    scalars: &[f32],
+    scores: &mut [f32],
+) {
+    let st = sc.stride();
+    let base = 2 + sc.k;
+    let inv = 1.0 / sc.ks as f32;
+    for (x, out) in scalars.chunks_exact(st).zip(scores.chunks_exact_mut(H)) {
+        let mut acc = [0.0f32; H];
+        for &v in &x[base..base + sc.ks] {
+            let (k, fr) = table.cell(v);
+            let c = &f[k * H..(k + 2) * H];
+            let (lo, hi) = c.split_at(H);
+            for h in 0..H {
+                acc[h] += lo[h] + fr * (hi[h] - lo[h]);
+            }
+        }
+        for (o, a) in out.iter_mut().zip(acc) {
+            *o += inv * a;
+        }
     }
 }
 

@@ -16,6 +16,7 @@ pub const TABLE_CHUNK: usize = 64;
 #[derive(Debug, Clone, Copy)]
 pub struct Table<'w> {
     x0: f32,
+    h: f32,
     inv_h: f32,
     n: usize,
     d: usize,
@@ -41,6 +42,11 @@ impl<'w> Table<'w> {
         let t = ((x - self.x0) * self.inv_h).clamp(0.0, last);
         let k = (t as usize).min(self.n - 2);
         (k, t - k as f32)
+    }
+
+    /// Grid point `t`, as the table was built on.
+    pub(crate) fn grid(&self, t: usize) -> f32 {
+        self.x0 + t as f32 * self.h
     }
 
     /// Entries of the grid.
@@ -119,6 +125,7 @@ pub(crate) fn build_table<'w>(
     }
     Ok(Table {
         x0,
+        h,
         inv_h: 1.0 / h,
         n,
         d,
@@ -153,7 +160,7 @@ fn fill_rows_generic(
     if let Some(rs) = rs.as_deref_mut()
         && fused_fits(sc, d, rs.heads)
     {
-        fused_rows(t, sc, scalars, d, rs);
+        fused_rows(t, sc, scalars, d, rs, g);
         return;
     }
     let st = sc.stride();
@@ -231,16 +238,23 @@ fn lerp_lanes(cell: &(&[f32], &[f32], f32), c: usize, out: &mut [f32; LANES]) {
 /// as the unfused path, so the same results. Dispatches on the head count so the per-head
 /// accumulators are registers.
 #[inline(always)]
-fn fused_rows(t: &Tables<'_>, sc: &Scales, scalars: &[f32], d: usize, rs: &mut RowScores<'_>) {
+fn fused_rows(
+    t: &Tables<'_>,
+    sc: &Scales,
+    scalars: &[f32],
+    d: usize,
+    rs: &mut RowScores<'_>,
+    spare: &mut [f32],
+) {
     match (rs.heads, sc.mean_a) {
-        (1, false) => fused_gse::<1, false>(t, sc, scalars, d, rs),
-        (2, false) => fused_gse::<2, false>(t, sc, scalars, d, rs),
-        (4, false) => fused_gse::<4, false>(t, sc, scalars, d, rs),
-        (8, false) => fused_gse::<8, false>(t, sc, scalars, d, rs),
-        (1, true) => fused_gse::<1, true>(t, sc, scalars, d, rs),
-        (2, true) => fused_gse::<2, true>(t, sc, scalars, d, rs),
-        (4, true) => fused_gse::<4, true>(t, sc, scalars, d, rs),
-        (8, true) => fused_gse::<8, true>(t, sc, scalars, d, rs),
+        (1, false) => fused_gse::<1, false>(t, sc, scalars, d, rs, spare),
+        (2, false) => fused_gse::<2, false>(t, sc, scalars, d, rs, spare),
+        (4, false) => fused_gse::<4, false>(t, sc, scalars, d, rs, spare),
+        (8, false) => fused_gse::<8, false>(t, sc, scalars, d, rs, spare),
+        (1, true) => fused_gse::<1, true>(t, sc, scalars, d, rs, spare),
+        (2, true) => fused_gse::<2, true>(t, sc, scalars, d, rs, spare),
+        (4, true) => fused_gse::<4, true>(t, sc, scalars, d, rs, spare),
+        (8, true) => fused_gse::<8, true>(t, sc, scalars, d, rs, spare),
         _ => fused_gse_any(t, sc, scalars, d, rs),
     }
 }
@@ -282,6 +296,109 @@ fn reduce_cells<const MEAN: bool>(cells: &[Cell<'_>], c: usize, inv: f32, e: &mu
     }
 }
 
+/// `out[(c·H + h)·LANES + l] = up[h·d + c·LANES + l]`: the folded queries with the heads of
+/// each register of channels adjacent, read in order by [`fused_gse3`].
+#[inline(always)]
+fn interleave<const H: usize>(up: &[f32], d: usize, out: &mut [f32]) {
+    for (c, o) in out.chunks_exact_mut(H * LANES).enumerate() {
+        for (h, o) in o.chunks_exact_mut(LANES).enumerate() {
+            o.copy_from_slice(&up[h * d + c * LANES..h * d + (c + 1) * LANES]);
+        }
+    }
+}
+
+/// [`fused_gse`] with three angular neighbours (every preset) and the distance term from the
+/// scalar tables `f` (`H × entries`): the three interpolated rows, their reduction and the
+/// head products run over lock-step chunk iterators, with the heads' folded queries
+/// interleaved per register (`upi`, [`interleave`]).
+#[inline(always)]
+fn fused_gse3<const H: usize, const MEAN: bool>(
+    t: &Tables<'_>,
+    sc: &Scales,
+    scalars: &[f32],
+    d: usize,
+    upi: &[f32],
+    f: &[f32],
+    scores: &mut [f32],
+) {
+    let st = sc.stride();
+    let inv_k = 1.0 / 3.0;
+    let n = t.dist.n;
+    let data = t.angle.data;
+    for (x, out) in scalars.chunks_exact(st).zip(scores.chunks_exact_mut(H)) {
+        let cell = |v: f32| {
+            let (k, fr) = t.angle.cell(v);
+            let (a, b) = data[k * d..(k + 2) * d].split_at(d);
+            (a, b, fr)
+        };
+        let (a0, b0, f0) = cell(x[1]);
+        let (a1, b1, f1) = cell(x[2]);
+        let (a2, b2, f2) = cell(x[3]);
+        let mut acc = [[0.0f32; LANES]; H];
+        let rows = a0
+            .chunks_exact(LANES)
+            .zip(b0.chunks_exact(LANES))
+            .zip(a1.chunks_exact(LANES).zip(b1.chunks_exact(LANES)))
+            .zip(a2.chunks_exact(LANES).zip(b2.chunks_exact(LANES)))
+            .zip(upi.chunks_exact(H * LANES));
+        for ((((a0, b0), (a1, b1)), (a2, b2)), u) in rows {
+            let mut e = [0.0f32; LANES];
+            for l in 0..LANES {
+                let v0 = a0[l] + f0 * (b0[l] - a0[l]);
+                let v1 = a1[l] + f1 * (b1[l] - a1[l]);
+                let v2 = a2[l] + f2 * (b2[l] - a2[l]);
+                e[l] = if MEAN {
+                    (v0 + v1 + v2) * inv_k
+                } else {
+                    let m = if v1 > v0 { v1 } else { v0 };
+                    if v2 > m { v2 } else { m }
+                };
+            }
+            for (a, u) in acc.iter_mut().zip(u.chunks_exact(LANES)) {
+                for l in 0..LANES {
+                    a[l] += u[l] * e[l];
+                }
+            }
+        }
+        let (k, fr) = t.dist.cell(x[0]);
+        for (h, (o, a)) in out.iter_mut().zip(acc.iter_mut()).enumerate() {
+            let (lo, hi) = (f[h * n + k], f[h * n + k + 1]);
+            *o += reduce_lanes(a) + (lo + fr * (hi - lo));
+        }
+    }
+}
+
+/// `f[h·n + t] = Σ_k phi_t[k·n + t] · v[h·m + k]`: the per-head scalar distance tables of one
+/// query row ([`DistanceScores`]), sixteen grid entries at a time.
+#[inline(always)]
+fn scalar_tables<const H: usize>(ds: &mut DistanceScores<'_>, n: usize) {
+    let m = ds.m;
+    let phi = &ds.phi_t[..m * n];
+    let v = &ds.v[..H * m];
+    let f = &mut ds.f[..H * n];
+    let full = n - n % LANES;
+    for t0 in (0..full).step_by(LANES) {
+        let mut acc = [[0.0f32; LANES]; H];
+        for k in 0..m {
+            let p = &phi[k * n + t0..k * n + t0 + LANES];
+            for (h, a) in acc.iter_mut().enumerate() {
+                let c = v[h * m + k];
+                for l in 0..LANES {
+                    a[l] += p[l] * c;
+                }
+            }
+        }
+        for (h, a) in acc.iter().enumerate() {
+            f[h * n + t0..h * n + t0 + LANES].copy_from_slice(a);
+        }
+    }
+    for t in full..n {
+        for h in 0..H {
+            f[h * n + t] = (0..m).map(|k| phi[k * n + t] * v[h * m + k]).sum();
+        }
+    }
+}
+
 #[inline(always)]
 fn fused_gse<const H: usize, const MEAN: bool>(
     t: &Tables<'_>,
@@ -289,12 +406,52 @@ fn fused_gse<const H: usize, const MEAN: bool>(
     scalars: &[f32],
     d: usize,
     rs: &mut RowScores<'_>,
+    spare: &mut [f32],
 ) {
+    if let Some(ds) = rs.dist.as_mut() {
+        scalar_tables::<H>(ds, t.dist.n);
+    }
+    let dist_f = rs.dist.as_ref().map(|ds| &ds.f[..H * t.dist.n]);
     let st = sc.stride();
     let inv_k = 1.0 / sc.k as f32;
     let empty: Cell<'_> = (&[], &[], 0.0);
     let mut cells = [empty; FUSED_MAX];
     let up = &rs.up[..H * d];
+    if let Some(f) = dist_f
+        && sc.k == 3
+        && spare.len() >= H * d
+    {
+        interleave::<H>(up, d, &mut spare[..H * d]);
+        fused_gse3::<H, MEAN>(t, sc, scalars, d, &spare[..H * d], f, rs.scores);
+        return;
+    }
+    if let Some(f) = dist_f {
+        // The distance term from the scalar tables, the angular rows as below.
+        let n = t.dist.n;
+        for (j, x) in scalars.chunks_exact(st).enumerate() {
+            for m in 0..sc.k {
+                cells[m] = t.angle.at(x[1 + m]);
+            }
+            let mut acc = [[0.0f32; LANES]; H];
+            let mut e = [0.0f32; LANES];
+            for c in (0..d).step_by(LANES) {
+                reduce_cells::<MEAN>(&cells[..sc.k], c, inv_k, &mut e);
+                for (h, a) in acc.iter_mut().enumerate() {
+                    let u = &up[h * d + c..h * d + c + LANES];
+                    for l in 0..LANES {
+                        a[l] += u[l] * e[l];
+                    }
+                }
+            }
+            let (k, fr) = t.dist.cell(x[0]);
+            let out = &mut rs.scores[j * H..(j + 1) * H];
+            for (h, (o, a)) in out.iter_mut().zip(acc.iter_mut()).enumerate() {
+                let (lo, hi) = (f[h * n + k], f[h * n + k + 1]);
+                *o += reduce_lanes(a) + (lo + fr * (hi - lo));
+            }
+        }
+        return;
+    }
     for (j, x) in scalars.chunks_exact(st).enumerate() {
         let dist = t.dist.at(x[0]);
         for m in 0..sc.k {
@@ -335,18 +492,35 @@ fn fused_gse_any(t: &Tables<'_>, sc: &Scales, scalars: &[f32], d: usize, rs: &mu
             let mut sub = RowScores {
                 up: &rs.up[h * d..(h + 1) * d],
                 us: None,
+                dist: None,
                 heads: 1,
                 scores: &mut one,
             };
             let x = &scalars[j * sc.stride()..(j + 1) * sc.stride()];
             if sc.mean_a {
-                fused_gse::<1, true>(t, sc, x, d, &mut sub);
+                fused_gse::<1, true>(t, sc, x, d, &mut sub, &mut []);
             } else {
-                fused_gse::<1, false>(t, sc, x, d, &mut sub);
+                fused_gse::<1, false>(t, sc, x, d, &mut sub, &mut []);
             }
             rs.scores[j * heads + h] = one[0];
         }
     }
+}
+
+/// The GSE distance term of one query row as per-head scalar tables (spec §3.6): with the
+/// distance table in rank-`m` form `T_d[t] ≈ Σ_n ℓ_n(x_t) C_n`
+/// ([`crate::transformer::basis`]), `up_h·T_d[t] = ℓ(x_t)·v_h` with `v_h = C up_h`, so a key
+/// reads two scalars per head instead of two rows of `d`.
+#[derive(Debug)]
+pub struct DistanceScores<'r> {
+    /// Rank `m`.
+    pub m: usize,
+    /// `v_h = C up_h`, `H × m`.
+    pub v: &'r [f32],
+    /// `ℓ(x_t)` at every grid entry, transposed: `m × entries`.
+    pub phi_t: &'r [f32],
+    /// The tables, `H × entries` (scratch).
+    pub f: &'r mut [f32],
 }
 
 /// Folded queries of one query row and the scores (`L × H`) they add to (see
@@ -355,6 +529,9 @@ fn fused_gse_any(t: &Tables<'_>, sc: &Scales, scalars: &[f32], d: usize, rs: &mu
 pub struct RowScores<'r> {
     /// `W_p,hᵀ q_h` per head, `H × d`.
     pub up: &'r [f32],
+    /// The distance term in scalar-table form, when the distance table has a rank-`m` form
+    /// (used by the fused kernel; every other path reads the rows).
+    pub dist: Option<DistanceScores<'r>>,
     /// `W_s,hᵀ q_h` per head, `H × d` (skeleton models).
     pub us: Option<&'r [f32]>,
     /// Heads H.
