@@ -12,12 +12,12 @@ const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(),
 fn preset_workspace_bytes_are_pinned() {
     let pinned: &[(Preset, usize)] = &[
         // Kept 41 890 048 (points 930 000 + fine 20 480 000 + coarse 20 480 000, padded)
-        // + max(backbone phase 129 561 984, head phase 18 326 784): the pyramid's tables and
-        // the backbone's working buffers, and after them the transformer (13 858 048),
+        // + max(backbone phase 129 561 984, head phase 18 832 640): the pyramid's tables and
+        // the backbone's working buffers, and after them the transformer (14 363 904),
         // matching (1 745 408) and registration (2 723 328) in the same bytes.
         (Preset::GeoTransformerKitti, 171_452_032),
         (Preset::GeoTransformer3DMatch, 138_146_176),
-        // The head phase grows to 27 562 432 (SEM and 64 skeleton tokens), still under the
+        // The head phase grows to 29 035 968 (SEM and 64 skeleton tokens), still under the
         // backbone phase.
         (Preset::SpealKitti, 171_452_032),
         (Preset::GeoTransformerKittiSmall, 67_163_776),
@@ -30,7 +30,7 @@ fn preset_workspace_bytes_are_pinned() {
     assert_eq!(KITTI_BYTES, 171_452_032);
     assert_eq!(
         workspace::phase_bytes(&ModelConfig::geotransformer_kitti(), &CAP),
-        [41_890_048, 129_561_984, 18_326_784]
+        [41_890_048, 129_561_984, 18_832_640]
     );
     // A LiDAR-style capacity with per-level caps.
     let lidar = Capacity::for_points(20_000)
