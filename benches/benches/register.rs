@@ -4,7 +4,11 @@
 //!
 //! Budget (issue: registration): ≤ 2.0 s end to end on one thread, workspace ≤ 64 MiB at a
 //! capacity of 2 × 20k input points (`Capacity::geometric(20_000, 2)`; weights read in place,
-//! not counted). The summary prints both and the workspace this input needs.
+//! not counted). The summary prints both and the workspace this input needs, then runs the burn
+//! reference (`speal_exporter::reference::Reference::register`, the same weights) once per setup
+//! on the same pair and prints its time and the ratio core / reference. The reference is slow
+//! (minutes for the full layouts); `SPEAL_BENCH_NO_REFERENCE` skips it, and
+//! `SPEAL_BENCH_REFERENCE=geotransformer_kitti` runs it for that setup only.
 
 use std::time::Instant;
 
@@ -14,18 +18,31 @@ use speal_core::tensor::DType;
 use speal_core::workspace::{Capacity, workspace_bytes};
 use speal_core::{Model, ModelConfig, Options, register};
 use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
+use speal_exporter::import::{StateDict, TensorData};
+use speal_exporter::reference::{Reference, plain_device};
 
 const BUDGET_S: f64 = 2.0;
 const BUDGET_BYTES: usize = 64 << 20;
 
-/// Random weights of `config`'s shapes ([`SplitMix64::scaled_values`]).
-fn random_model(config: &ModelConfig, seed: u64) -> AlignedBytes {
+/// Random weights of `config`'s shapes ([`SplitMix64::scaled_values`]) as a blob and as the
+/// state dict the reference loads.
+fn random_model(config: &ModelConfig, seed: u64) -> (AlignedBytes, StateDict) {
     let mut rng = SplitMix64(seed);
+    let mut state = StateDict::default();
     let bytes = blob_from_fn(config, DType::F32, |name, shape| {
-        rng.scaled_values(name, shape)
+        let values = rng.scaled_values(name, shape);
+        let dims = shape.dims().iter().map(|&d| d as usize).collect();
+        state.tensors.insert(
+            name.to_owned(),
+            TensorData {
+                shape: dims,
+                values: values.clone(),
+            },
+        );
+        values
     })
     .unwrap();
-    AlignedBytes::copy_from(&bytes)
+    (AlignedBytes::copy_from(&bytes), state)
 }
 
 fn bench(c: &mut Criterion) {
@@ -36,10 +53,11 @@ fn bench(c: &mut Criterion) {
         ("geotransformer_kitti", ModelConfig::geotransformer_kitti()),
         ("speal_kitti", ModelConfig::speal_kitti()),
     ];
-    let blobs: Vec<AlignedBytes> = setups.iter().map(|(_, c)| random_model(c, 3)).collect();
+    let models: Vec<(AlignedBytes, StateDict)> =
+        setups.iter().map(|(_, c)| random_model(c, 3)).collect();
     let mut g = c.benchmark_group("kitti_bench_register");
     g.sample_size(10);
-    for ((name, config), blob) in setups.iter().zip(&blobs) {
+    for ((name, config), (blob, _)) in setups.iter().zip(&models) {
         let model = Model::open(blob.as_slice()).unwrap();
         let mut arena = vec![0u64; workspace_bytes(config, &cap) / 8 + 1];
         g.bench_function(*name, |b| {
@@ -62,7 +80,9 @@ fn bench(c: &mut Criterion) {
         return;
     }
     println!("points: ref {}, src {}", r.len(), s.len());
-    for ((name, config), blob) in setups.iter().zip(&blobs) {
+    let only = std::env::var("SPEAL_BENCH_REFERENCE").ok();
+    let with_reference = std::env::var_os("SPEAL_BENCH_NO_REFERENCE").is_none();
+    for ((name, config), (blob, state)) in setups.iter().zip(&models) {
         let model = Model::open(blob.as_slice()).unwrap();
         let mut arena = vec![0u64; workspace_bytes(config, &cap) / 8 + 1];
         let mut runs = [0.0f64; 3];
@@ -101,6 +121,25 @@ fn bench(c: &mut Criterion) {
             },
             workspace_bytes(config, &cap),
         );
+        if !with_reference || only.as_deref().is_some_and(|o| o != *name) {
+            continue;
+        }
+        let device = plain_device();
+        let reference = Reference::load(config, state, &device).unwrap();
+        let t0 = Instant::now();
+        let out = reference.register(&s, &r);
+        let elapsed = t0.elapsed().as_secs_f64();
+        match out {
+            Ok(out) => println!(
+                "{name}: burn reference {elapsed:.1} s (one run, same pair and weights), core / \
+                 reference {:.4} ({:.0}× faster); reference {} correspondences, {} inliers",
+                runs[1] / elapsed,
+                elapsed / runs[1],
+                out.registration.corr_scores.len(),
+                out.inliers,
+            ),
+            Err(e) => println!("{name}: burn reference failed after {elapsed:.1} s: {e}"),
+        }
     }
 }
 

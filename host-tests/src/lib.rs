@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 pub mod golden;
+pub mod kabsch;
 
 use proptest::prelude::*;
 use speal_core::config::{BlockKind, BlockList, MAX_BLOCKS, MAX_STAGES, ModelConfig, Reduction};

@@ -1,6 +1,8 @@
 //! Reference model in burn, trainable: the KPConv-FPN backbone (facts §2–§3), the Skeleton
 //! Extraction Module (spec §2) and the (Skeleton-Aware) Geometric Transformer (facts §4,
-//! spec §3), run together on a pair of clouds by [`CoarseHead`].
+//! spec §3), run together on a pair of clouds by [`CoarseHead`]; the matching stage
+//! ([`matching`], facts §5.2–5.3, spec §4) and the registration stage ([`registration`], facts
+//! §5.4–5.6); the whole pipeline by [`Reference::register`] (spec §1).
 //!
 //! Everything here is written against burn's device-dispatched tensors, so one model runs on any
 //! backend the `burn` dependency enables: [`plain_device`] for inference and validation,
@@ -22,7 +24,11 @@ mod backbone;
 mod blocks;
 mod embedding;
 mod kpconv;
+pub mod matching;
 mod pyramid;
+mod register;
+pub mod registration;
+mod select;
 mod sem;
 mod transformer;
 
@@ -34,6 +40,7 @@ pub use blocks::{
 pub use embedding::{EmbeddingProjections, sinusoidal};
 pub use kpconv::KpConv;
 pub use pyramid::PyramidTensors;
+pub use register::{BackboneCloud, CloudOutput, Reference, RegisterOutput};
 pub use sem::{Sem, SemOutput};
 pub use transformer::{
     AttentionLayer, CloudCoarse, CloudTokens, CoarseHead, CoarseOutput, Transformer,
@@ -88,6 +95,10 @@ pub enum ReferenceError {
     /// angular neighbours or the skeleton, mismatched shapes).
     #[error("input: {0}")]
     Input(String),
+    /// The engine's pyramid builder refused the input (data preparation for
+    /// [`Reference::register`]).
+    #[error("building the pyramid: {0}")]
+    Build(speal_core::Error),
     /// A tensor could not be read back from the device.
     #[error("reading a tensor: {0}")]
     Read(String),
