@@ -45,8 +45,8 @@ pub struct Capacity {
     pub level_points: [u32; MAX_STAGES],
     /// Skeleton points per cloud; must be at least the model's N_s.
     pub skeleton: u32,
-    /// Dense output correspondences; 0 means the model's exact worst case
-    /// (`(N_c) · K · topk`: mutual top-k admits at most `K · topk` per patch pair).
+    /// Dense output correspondences; 0 means the model's exact worst case: `N_c · K · topk`
+    /// with the mutual test, `N_c · min(K², 2·K·topk)` without.
     pub correspondences: u32,
 }
 
@@ -112,8 +112,18 @@ impl Capacity {
         }
         let n = config.matching.num_correspondences as u32;
         let k = config.matching.num_points_in_patch as u32;
-        n.saturating_mul(k)
-            .saturating_mul(config.registration.topk as u32)
+        let topk = config.registration.topk as u32;
+        let top = if topk < k { topk } else { k };
+        // Facts §5.4: the mutual test keeps at most `top` per row; without it a pair is kept
+        // when it is in its row's or its column's top-k: at most `2·K·top`, and `K·K`.
+        let per_pair = if config.registration.mutual {
+            k.saturating_mul(top)
+        } else {
+            let union = k.saturating_mul(top).saturating_mul(2);
+            let all = k.saturating_mul(k);
+            if union < all { union } else { all }
+        };
+        n.saturating_mul(per_pair)
     }
 
     /// Checks the capacity against itself and the model.

@@ -656,16 +656,8 @@ fn check(
 ) -> Result<String, TestCaseError> {
     let blob = blob_of(config, state);
     let model = Model::open(blob.as_slice()).unwrap();
-    let mut cap = Capacity::for_points(r.len().max(src.len()) as u32);
-    if !config.registration.mutual {
-        // Without the mutual test a pair admits up to 2·K·topk correspondences, beyond the
-        // capacity's default worst case for mutual selection.
-        let m = &config.matching;
-        cap.correspondences = 2
-            * m.num_correspondences as u32
-            * m.num_points_in_patch as u32
-            * config.registration.topk as u32;
-    }
+    // The default worst case of dense correspondences, mutual or not.
+    let cap = Capacity::for_points(r.len().max(src.len()) as u32);
     let core = match run_core(config, &model, &cap, src, r) {
         Ok(c) => c,
         Err(e @ Error::TooFewPoints { .. }) => {
@@ -725,6 +717,13 @@ fn check(
         let e1 = err(&core.clouds[c].feats_f, &values(&own_bb[c].feats_f));
         let e2 = err(&core_coarse[c], &values(&own_bb[c].feats_c));
         w.backbone = [w.backbone[0].max(e1), w.backbone[1].max(e2)];
+        // Amplified rounding stays within an order of magnitude of `TOL`; more is a defect
+        // of one side, which no fallback may hide.
+        prop_assert!(
+            e1.max(e2) <= 10.0 * TOL,
+            "{side} backbone differs by {:.1e}",
+            e1.max(e2)
+        );
         if e1.max(e2) > TOL {
             backbone_note = format!(
                 "; {side} backbone rounding {:.1e}, later stages on the engine's backbone outputs",
