@@ -1,9 +1,10 @@
 //! End-to-end registration (spec §1): pyramid → backbone → SEM → transformer → matching →
-//! registration, every stage in the one caller arena, in the order of
-//! [`crate::workspace::region`]: the kept regions first, then the pyramid's tables and the
-//! backbone in a [`Carver::scope`] whose bytes the head stages take again.
+//! registration, every stage in the one caller arena laid out by [`crate::workspace::region`]:
+//! the pyramid's points first, then the static plan of [`crate::backbone::layout`], whose last
+//! buffer the head stages carve in order.
 
 use crate::backbone;
+use crate::backbone::layout::{self, Kind, Steps, head_step, typed};
 use crate::error::{Error, Result};
 use crate::input::Point;
 use crate::matching::{self, HybridSet, MatchInput};
@@ -83,25 +84,31 @@ pub fn register<'w>(
         });
     }
     let mut carver = Carver::new(arena)?;
-    let carver = &mut carver;
-    // Phase::Kept: the pyramid's points and the backbone's outputs.
-    let points = pyramid::build::carve_points(config, cap, carver)?;
-    let outputs = backbone::carve_outputs(config, cap, carver)?;
-    // Phase::Backbone: tables and working buffers in a scope the head then reuses.
-    let (levels, out) = {
-        let mut scratch = carver.scope();
-        let built = pyramid::build::build_into(config, cap, points, &mut scratch, ref_points, src)?;
-        let out = backbone::forward_into(
-            config,
-            cap,
-            &weights.backbone,
-            &built.view,
-            outputs,
-            &mut scratch,
-            |_, _, _| {},
-        )?;
-        (built.levels, out)
+    // The pyramid's points live for the whole call; everything else is in the static plan
+    // (`backbone::layout`): per-level tables and working buffers, the fine and coarse
+    // features, and the head's regions.
+    let points = pyramid::build::carve_points(config, cap, &mut carver)?;
+    let plan = crate::workspace::plan(config, cap);
+    let mut steps = Steps::new(carver.take_bytes(plan.bytes)?, plan)?;
+    let levels = {
+        let [keys] = steps.get([layout::KEYS])?;
+        pyramid::build::levels_into(config, cap, points, typed(keys)?, ref_points, src)?
     };
+    backbone::run(
+        config,
+        &weights.backbone,
+        &levels,
+        None,
+        &mut steps,
+        |_, _, _| {},
+    )?;
+    let l = config.num_stages();
+    steps.at(head_step(config))?;
+    let [fine_b, coarse_b, head] =
+        steps.into_parts([Kind::Features(1), Kind::Features((l - 1) as u8), Kind::Head])?;
+    let out = backbone::forward::outputs(config, &levels, fine_b, coarse_b)?;
+    let mut carver = Carver::new(head)?;
+    let carver = &mut carver;
     let last = config.num_stages() - 1;
     let split = |level: usize, feats: &'w [f32], width: usize| -> Result<_> {
         let lv = levels.get(level).ok_or(Error::Internal)?;

@@ -2,10 +2,10 @@
 //!
 //! The engine allocates nothing. All intermediate data lives in one caller-provided byte arena
 //! whose exact size, [`workspace_bytes`], is a `const fn` of the model configuration and a
-//! [`Capacity`]. The arena is carved into 64-byte aligned regions in a fixed order
-//! ([`region`]); the same function lists them for the size query and for the engine, so the two
-//! cannot drift apart. Each region has a [`Phase`]: the backbone's working memory and the head's
-//! lie over each other ([`Carver::scope`]).
+//! [`Capacity`]. The arena holds 64-byte aligned regions ([`region`], [`region_offset`]): the
+//! pyramid's points, then the static plan of [`crate::backbone::layout`], where every buffer has
+//! a span of steps and buffers never live together share bytes. The same functions size the
+//! arena and place the engine's buffers, so the two cannot drift apart.
 //!
 //! Why a caller arena rather than const-generic buffers: the layout (stage count, widths,
 //! neighbour limits) is read from the blob at run time, so buffer sizes are not known to the
@@ -73,6 +73,30 @@ impl Capacity {
         while s < MAX_STAGES {
             den = den.saturating_mul(d);
             let n = (points as u64).div_ceil(den);
+            c.level_points[s] = if n == 0 { 1 } else { n as u32 };
+            s += 1;
+        }
+        c
+    }
+
+    /// `points` per cloud at level 0 and `⌈points · (den/num)^s⌉` at level s: the planning rule
+    /// [`geometric`](Self::geometric) with a rational divisor `num/den`. At 5/2 it holds the
+    /// subsampling measured on the shared KITTI benchmark pair (2.27–2.64× per level, 37.9×
+    /// from level 0 to 4, against 39.1× planned).
+    pub const fn geometric_ratio(points: u32, num: u32, den: u32) -> Capacity {
+        let mut c = Capacity::for_points(points);
+        let (num, den) = if num == 0 || den == 0 || num < den {
+            (1u64, 1u64)
+        } else {
+            (num as u64, den as u64)
+        };
+        // n_s = ⌈n_{s−1} · den / num⌉ would round at every level; use the exact power.
+        let (mut pn, mut pd) = (1u64, 1u64);
+        let mut s = 1;
+        while s < MAX_STAGES {
+            pn = pn.saturating_mul(den);
+            pd = pd.saturating_mul(num);
+            let n = (points as u64).saturating_mul(pn).div_ceil(pd);
             c.level_points[s] = if n == 0 { 1 } else { n as u32 };
             s += 1;
         }
@@ -149,18 +173,17 @@ impl Capacity {
     }
 }
 
-/// When a region is live. `register` runs the backbone and the head (SEM, transformer,
-/// matching, registration) one after the other, so their working memory shares the bytes after
-/// the [`Phase::Kept`] regions: the arena is `kept + max(backbone, head)`.
+/// What a region is for, as `speal info` groups them. When it is live is
+/// [`Region::first`]..=[`Region::last`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Phase {
     /// Live for the whole call: the pyramid's points and the backbone's two outputs.
     #[default]
     Kept,
-    /// The pyramid's neighbour tables and scratch and the backbone's working buffers: dead once
-    /// the backbone has returned.
+    /// The pyramid's neighbour tables and scratch and the backbone's working buffers, each
+    /// live for the steps that use it.
     Backbone,
-    /// The SEM, transformer, matching and registration regions, laid over the backbone phase.
+    /// The SEM, transformer, matching and registration regions (the last step).
     Head,
 }
 
@@ -173,8 +196,12 @@ pub struct Region {
     pub level: Option<u8>,
     /// Size in bytes (before alignment padding).
     pub bytes: usize,
-    /// When the region is live (set by [`region`]; stage plans leave the default).
+    /// What the region is for (set by [`region`]; stage plans leave the default).
     pub phase: Phase,
+    /// First step of [`crate::backbone::layout`] it is live at (set by [`region`]).
+    pub first: u16,
+    /// Last step it is live at.
+    pub last: u16,
 }
 
 impl Region {
@@ -185,13 +212,22 @@ impl Region {
             level,
             bytes,
             phase: Phase::Kept,
+            first: 0,
+            last: u16::MAX,
         }
     }
 
-    /// The same region in `phase`.
-    pub const fn in_phase(mut self, phase: Phase) -> Region {
+    /// The same region in `phase`, live at steps `first..=last`.
+    pub const fn live(mut self, phase: Phase, first: u16, last: u16) -> Region {
         self.phase = phase;
+        self.first = first;
+        self.last = last;
         self
+    }
+
+    /// Whether both are live at some step.
+    pub const fn meets(&self, other: &Region) -> bool {
+        self.first <= other.last && other.first <= self.last
     }
 
     /// Size padded to [`REGION_ALIGN`].
@@ -309,48 +345,78 @@ pub const fn pyramid_region(config: &ModelConfig, cap: &Capacity, i: usize) -> O
     Some(Region::new(scratch.0, None, scratch.1))
 }
 
+/// Bytes of the pyramid's points (the input and levels 1..L), each padded: the start of the
+/// arena, live for the whole call.
+const fn points_bytes(config: &ModelConfig, cap: &Capacity) -> usize {
+    let mut total = 0;
+    let mut i = 0;
+    while i < config.num_stages() {
+        if let Some(reg) = pyramid_region(config, cap, i) {
+            total += reg.padded();
+        }
+        i += 1;
+    }
+    total
+}
+
+/// Bytes of the head's regions, each padded ([`head_region`]).
+const fn head_bytes(config: &ModelConfig, cap: &Capacity) -> usize {
+    plan_bytes!(head_region, config, cap)
+}
+
+/// The static plan of everything after the pyramid's points ([`crate::backbone::layout`]):
+/// the per-level tables, the backbone's buffers and the head, each live for its steps.
+pub const fn plan(config: &ModelConfig, cap: &Capacity) -> crate::backbone::layout::Plan {
+    crate::backbone::layout::Plan::new(config, cap, head_bytes(config, cap), true)
+}
+
 /// The `i`-th region of the workspace of [`crate::register`] for (`config`, `cap`), or `None`
 /// past the last.
 ///
-/// Order: the [`Phase::Kept`] regions (the input and the pyramid's points, the backbone's fine
-/// and coarse outputs, [`crate::backbone::plan::output_region`]); the [`Phase::Backbone`]
-/// regions (the pyramid's tables and scratch, [`pyramid_region`], then the backbone's working
-/// buffers, [`crate::backbone::plan::region`]); the [`Phase::Head`] regions of the SEM,
+/// Order: the pyramid's points ([`pyramid_region`] 0..L, live for the whole call); the buffers
+/// of [`plan`] in its list order, the head buffer expanded into the regions of the SEM,
 /// transformer, matching and registration ([`crate::skeleton::plan::region`],
 /// [`crate::transformer::plan::region`], [`crate::matching::plan::region`],
-/// [`crate::registration::plan::region`]).
+/// [`crate::registration::plan::region`]), which those stages take in that order.
 pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
     let l = config.num_stages();
-    let points = l; // input.points and pyramid.points of levels 1..L
-    if i < points {
-        return pyramid_region(config, cap, i);
-    }
-    let mut i = i - points;
-    let n = region_count!(crate::backbone::plan::output_region, config, cap);
-    if i < n {
-        return crate::backbone::plan::output_region(config, cap, i);
-    }
-    i -= n;
-    let n = region_count!(pyramid_region, config, cap) - points;
-    if i < n {
-        return match pyramid_region(config, cap, points + i) {
-            Some(reg) => Some(reg.in_phase(Phase::Backbone)),
+    let end = crate::backbone::layout::head_step(config);
+    if i < l {
+        return match pyramid_region(config, cap, i) {
+            Some(reg) => Some(reg.live(Phase::Kept, 0, end)),
             None => None,
         };
     }
-    i -= n;
-    let n = region_count!(crate::backbone::plan::region, config, cap);
-    if i < n {
-        return match crate::backbone::plan::region(config, cap, i) {
-            Some(reg) => Some(reg.in_phase(Phase::Backbone)),
+    let i = i - l;
+    let p = plan(config, cap);
+    let heads = region_count!(head_region, config, cap);
+    // Plan buffers before the head keep their list index; the head is the last.
+    let buffers = p.len() - 1;
+    if i < buffers {
+        return match p.get(i) {
+            Some(b) => Some(plan_region(&b, l)),
             None => None,
         };
     }
-    i -= n;
-    match head_region(config, cap, i) {
-        Some(reg) => Some(reg.in_phase(Phase::Head)),
-        None => None,
+    let i = i - buffers;
+    if i < heads {
+        return match head_region(config, cap, i) {
+            Some(reg) => Some(reg.live(Phase::Head, end, end)),
+            None => None,
+        };
     }
+    None
+}
+
+/// The region of plan buffer `b`.
+const fn plan_region(b: &crate::backbone::layout::Buffer, l: usize) -> Region {
+    use crate::backbone::layout::Kind;
+    let phase = match b.kind {
+        Kind::Features(s) if s == 1 || s as usize == l - 1 => Phase::Kept,
+        Kind::Head => Phase::Head,
+        _ => Phase::Backbone,
+    };
+    Region::new(b.kind.name(), b.kind.level(), b.bytes).live(phase, b.first, b.last)
 }
 
 /// Region `i` of the stages after the backbone, in pipeline order: skeleton, transformer,
@@ -388,42 +454,46 @@ const fn max_limit(config: &ModelConfig) -> usize {
     m
 }
 
-/// Padded bytes of the regions of each phase: `[kept, backbone, head]`.
-pub const fn phase_bytes(config: &ModelConfig, cap: &Capacity) -> [usize; 3] {
-    let mut total = [0usize; 3];
-    let mut i = 0;
-    while let Some(reg) = region(config, cap, i) {
-        total[reg.phase as usize] += reg.padded();
-        i += 1;
-    }
-    total
-}
-
-/// Exact arena bytes for (`config`, `cap`): the [`Phase::Kept`] regions, then the larger of the
-/// two phases laid over each other, each region padded to [`REGION_ALIGN`].
+/// Exact arena bytes for (`config`, `cap`): the pyramid's points, then the static plan.
 pub const fn workspace_bytes(config: &ModelConfig, cap: &Capacity) -> usize {
-    let [kept, backbone, head] = phase_bytes(config, cap);
-    kept + if backbone > head { backbone } else { head }
+    points_bytes(config, cap) + plan(config, cap).bytes
 }
 
-/// Byte offset of region `i` in the arena (its start is [`REGION_ALIGN`]-aligned): the kept
-/// regions come first, and each later phase starts where they end.
+/// Byte offset of region `i` in the arena (its start is [`REGION_ALIGN`]-aligned).
 pub const fn region_offset(config: &ModelConfig, cap: &Capacity, i: usize) -> usize {
-    let phase = match region(config, cap, i) {
-        Some(reg) => reg.phase as usize,
+    let l = config.num_stages();
+    if i < l {
+        let mut off = 0;
+        let mut j = 0;
+        while j < i {
+            if let Some(reg) = pyramid_region(config, cap, j) {
+                off += reg.padded();
+            }
+            j += 1;
+        }
+        return off;
+    }
+    let base = points_bytes(config, cap);
+    let p = plan(config, cap);
+    let buffers = p.len() - 1;
+    let i = i - l;
+    if i < buffers {
+        return match p.get(i) {
+            Some(b) => base + b.offset,
+            None => workspace_bytes(config, cap),
+        };
+    }
+    let head = match p.get(buffers) {
+        Some(b) => b.offset,
         None => return workspace_bytes(config, cap),
     };
-    let mut off = 0usize;
+    let k = i - buffers;
+    let mut off = base + head;
     let mut j = 0;
-    while j < i {
-        match region(config, cap, j) {
-            Some(reg) => {
-                let p = reg.phase as usize;
-                if p == Phase::Kept as usize || p == phase {
-                    off += reg.padded();
-                }
-            }
-            None => break,
+    while j < k {
+        match head_region(config, cap, j) {
+            Some(reg) => off += reg.padded(),
+            None => return workspace_bytes(config, cap),
         }
         j += 1;
     }
@@ -539,7 +609,7 @@ impl<'w> Carver<'w> {
 
     /// A carver over the rest of this one's arena, for regions that die before this carver
     /// hands out more: what it hands out borrows `self`, so once it is dropped the same bytes
-    /// are handed out again (the overlaid phases of [`Phase`]).
+    /// are handed out again.
     pub fn scope(&mut self) -> Carver<'_> {
         Carver {
             rest: &mut *self.rest,
@@ -550,6 +620,27 @@ impl<'w> Carver<'w> {
     /// Bytes handed out so far, padding included.
     pub fn offset(&self) -> usize {
         self.offset
+    }
+
+    /// The next `count` bytes as they are (not zeroed): for a planned arena whose buffers are
+    /// zeroed on first use ([`crate::backbone::layout::Steps`]).
+    pub fn take_bytes(&mut self, count: usize) -> Result<&'w mut [u8]> {
+        let padded = count.div_ceil(REGION_ALIGN) * REGION_ALIGN;
+        if self.rest.len() < count {
+            return Err(Error::CapacityExceeded {
+                what: Resource::Bytes,
+                needed: (self.offset + padded) as u64,
+                capacity: (self.offset + self.rest.len()) as u64,
+            });
+        }
+        let rest = core::mem::take(&mut self.rest);
+        let (head, tail) = rest.split_at_mut(count);
+        self.rest = match tail.len().checked_sub(padded - count) {
+            Some(_) => &mut tail[padded - count..],
+            None => &mut [],
+        };
+        self.offset += padded;
+        Ok(head)
     }
 
     /// The next region, `count` elements of `T`, zeroed. Fails with

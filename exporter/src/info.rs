@@ -116,21 +116,28 @@ impl ModelInfo {
                 .map(|l| self.capacity.level(l))
                 .collect::<Vec<_>>()
         );
-        let [kept, backbone, head] = workspace::phase_bytes(c, &self.capacity);
+        let points: usize = workspace::regions(c, &self.capacity)
+            .take(c.num_stages())
+            .map(|r| r.padded())
+            .sum();
         let _ = writeln!(
             s,
-            "workspace bytes: {} (kept {kept} + max(backbone phase {backbone}, head phase {head}))",
-            self.workspace_bytes
+            "workspace bytes: {} (pyramid points {points} + the static plan of tables, backbone \
+             and head {}); regions with their offset and live steps:",
+            self.workspace_bytes,
+            self.workspace_bytes - points
         );
-        for r in workspace::regions(c, &self.capacity) {
+        for (i, r) in workspace::regions(c, &self.capacity).enumerate() {
             let level = r.level.map(|l| format!("[{l}]")).unwrap_or_default();
             let phase = format!("{:?}", r.phase).to_lowercase();
+            let live = format!("{}..={}", r.first, r.last);
             let _ = writeln!(
                 s,
-                "  {:<8} {:<32} {:>12}",
+                "  {:<8} {:<32} {:>12} @{:>10}  {live}",
                 phase,
                 format!("{}{level}", r.name),
-                r.bytes
+                r.bytes,
+                workspace::region_offset(c, &self.capacity, i),
             );
         }
         let _ = writeln!(s, "configuration: {c:#?}");

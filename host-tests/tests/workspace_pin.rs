@@ -5,43 +5,73 @@ use speal_core::workspace::{self, Capacity, Phase, Workspace, workspace_bytes};
 use speal_core::{ModelConfig, Preset};
 
 const CAP: Capacity = Capacity::geometric(20_000, 2);
+/// The planning rule of the 64 MiB budget: levels shrink by 5/2 (the subsampling measured on
+/// the KITTI benchmark pair is 2.27–2.64× per level).
+const LIDAR: Capacity = Capacity::geometric_ratio(20_000, 5, 2);
 // The size query is a `const fn`: firmware can size a static arena at compile time.
-const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(), &CAP);
+const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(), &LIDAR);
 
 #[test]
 fn preset_workspace_bytes_are_pinned() {
-    let pinned: &[(Preset, usize)] = &[
-        // Kept 41 890 048 (points 930 000 + fine 20 480 000 + coarse 20 480 000, padded)
-        // + max(backbone phase 129 561 984, head phase 18 832 640): the pyramid's tables and
-        // the backbone's working buffers, and after them the transformer (14 363 904),
-        // matching (1 745 408) and registration (2 723 328) in the same bytes.
-        (Preset::GeoTransformerKitti, 171_452_032),
-        (Preset::GeoTransformer3DMatch, 138_146_176),
-        // The head phase grows to 29 035 968 (SEM and 64 skeleton tokens), still under the
-        // backbone phase.
-        (Preset::SpealKitti, 171_452_032),
-        (Preset::GeoTransformerKittiSmall, 67_163_776),
-        (Preset::GeoTransformer3DMatchSmall, 51_442_048),
-        (Preset::SpealKittiSmall, 67_163_776),
+    // (preset, levels halving, levels shrinking by 5/2)
+    // KITTI at 5/2: pyramid points 791 808 + the plan 62 046 208, which peaks at level 4's
+    // second block (the skip features of levels 1–3, level 4's output and unary2 product).
+    let pinned: &[(Preset, usize, usize)] = &[
+        (Preset::GeoTransformerKitti, 111_951_936, 62_838_016),
+        (Preset::GeoTransformer3DMatch, 91_237_568, 56_927_232),
+        // The SEM and 64 skeleton tokens: the head fits beside the kept features only 1.4 MB
+        // above the KITTI plan.
+        (Preset::SpealKitti, 111_951_936, 64_230_656),
+        (Preset::GeoTransformerKittiSmall, 30_896_192, 19_837_952),
+        (Preset::GeoTransformer3DMatchSmall, 25_166_400, 16_822_784),
+        (Preset::SpealKittiSmall, 31_779_904, 19_837_952),
     ];
-    for &(p, bytes) in pinned {
-        assert_eq!(workspace_bytes(&p.config(), &CAP), bytes, "{}", p.name());
+    for &(p, halving, lidar) in pinned {
+        let got = (
+            workspace_bytes(&p.config(), &CAP),
+            workspace_bytes(&p.config(), &LIDAR),
+        );
+        assert_eq!(got, (halving, lidar), "{}", p.name());
     }
-    assert_eq!(KITTI_BYTES, 171_452_032);
     assert_eq!(
-        workspace::phase_bytes(&ModelConfig::geotransformer_kitti(), &CAP),
-        [41_890_048, 129_561_984, 18_832_640]
+        (1..5).map(|s| LIDAR.level(s)).collect::<Vec<_>>(),
+        [8_000, 3_200, 1_280, 512]
     );
-    // A LiDAR-style capacity with per-level caps.
-    let lidar = Capacity::for_points(20_000)
-        .with_level(1, 8_000)
-        .with_level(2, 3_000)
-        .with_level(3, 1_200)
-        .with_level(4, 500);
-    assert_eq!(
-        workspace_bytes(&ModelConfig::geotransformer_kitti(), &lidar),
-        137_490_368
-    );
+    assert_eq!(KITTI_BYTES, 62_838_016);
+    for p in [Preset::GeoTransformerKitti, Preset::SpealKitti] {
+        assert!(
+            workspace_bytes(&p.config(), &LIDAR) <= 64 << 20,
+            "{}",
+            p.name()
+        );
+    }
+}
+
+/// The greedy plan is never below the bytes live at its busiest step (a bound no plan
+/// beats), and for the KITTI layout it reaches it.
+#[test]
+fn plan_reaches_the_live_bound() {
+    use speal_core::backbone::layout::head_step;
+    for p in Preset::ALL {
+        let c = p.config();
+        for cap in [CAP, LIDAR] {
+            let plan = workspace::plan(&c, &cap);
+            let steps = head_step(&c) as usize + 1;
+            let mut live = vec![0usize; steps];
+            for i in 0..plan.len() {
+                let b = plan.get(i).unwrap();
+                for l in &mut live[b.first as usize..=b.last as usize] {
+                    *l += b.padded();
+                }
+            }
+            let bound = *live.iter().max().unwrap();
+            assert!(plan.bytes >= bound, "{}", p.name());
+            println!("{}: plan {} bound {bound}", p.name(), plan.bytes);
+            if p == Preset::GeoTransformerKitti {
+                assert_eq!(plan.bytes, bound);
+            }
+        }
+    }
 }
 
 /// Streaming attention (spec §3.6): the transformer's workspace is affine in the token count
@@ -98,67 +128,85 @@ fn pyramid_regions_are_pinned() {
     let end = speal_core::pyramid::build::bytes(&c, &CAP);
     let sum: usize = want.iter().map(|w| w.1.next_multiple_of(64)).sum();
     assert_eq!(end, sum);
-    // In the register workspace the points are kept for the whole call and the tables and
-    // scratch die with the backbone.
+    // In the register workspace the points are kept for the whole call; the tables are built
+    // per level in the static plan (the upsampling tables hold their nearest column only).
     let listed: Vec<_> = workspace::regions(&c, &CAP)
         .filter(|r| r.name.starts_with("input.") || r.name.starts_with("pyramid."))
         .map(|r| (r.name, r.bytes, r.phase))
         .collect();
-    assert_eq!(listed.len(), want.len());
-    for (i, (got, want)) in listed.iter().zip(&want).enumerate() {
-        assert_eq!((got.0, got.1), *want);
-        let phase = if i < 5 { Phase::Kept } else { Phase::Backbone };
-        assert_eq!(got.2, phase, "{}", got.0);
+    for (got, want) in listed.iter().zip(&want).take(5) {
+        assert_eq!((got.0, got.1, got.2), (want.0, want.1, Phase::Kept));
     }
+    let up: Vec<_> = listed
+        .iter()
+        .filter(|r| r.0 == "pyramid.upsampling")
+        .map(|r| (r.1, r.2))
+        .collect();
+    assert_eq!(up, [(rows * 4, Phase::Backbone); 3]);
     // Scratch: 160 000 + 160 000 + 240 000 + 896 = 560 896 bytes; 97 040 896 in all.
     assert_eq!(sum, 97_040_896);
 }
 
-/// The kept regions tile the front of the arena; the backbone and head phases each tile the
-/// rest from the same start (they are laid over each other); the larger one ends the arena.
+/// Regions live at the same step never share a byte; every region is aligned and inside the
+/// arena, and the arena ends with the highest region; the head's regions tile its buffer.
 #[test]
-fn regions_tile_the_workspace_exactly() {
+fn live_regions_never_overlap() {
     for p in Preset::ALL {
         let c = p.config();
-        let mut ends = [0usize; 3];
-        let mut seen = [false; 3];
-        let mut last_phase = Phase::Kept;
-        for (i, r) in workspace::regions(&c, &CAP).enumerate() {
-            let off = workspace::region_offset(&c, &CAP, i);
-            assert_eq!(off % workspace::REGION_ALIGN, 0);
-            let k = r.phase as usize;
-            // Phases are listed in order, each once.
-            assert!(r.phase as usize >= last_phase as usize, "{}", r.name);
-            last_phase = r.phase;
-            if !seen[k] && k > 0 {
-                assert_eq!(
-                    off,
-                    ends[0].next_multiple_of(64),
-                    "{}: {}",
-                    p.name(),
-                    r.name
-                );
-            } else if seen[k] {
-                assert_eq!(
-                    off,
-                    ends[k].next_multiple_of(64),
-                    "{}: {}",
-                    p.name(),
-                    r.name
-                );
-            } else {
-                assert_eq!(off, 0);
+        for cap in [CAP, LIDAR] {
+            let total = workspace_bytes(&c, &cap);
+            let regs: Vec<_> = workspace::regions(&c, &cap)
+                .enumerate()
+                .map(|(i, r)| (r, workspace::region_offset(&c, &cap, i)))
+                .collect();
+            let mut end = 0;
+            for (r, off) in &regs {
+                assert_eq!(off % workspace::REGION_ALIGN, 0, "{}", r.name);
+                assert!(off + r.bytes <= total, "{}: {}", p.name(), r.name);
+                end = end.max(off + r.padded());
             }
-            seen[k] = true;
-            ends[k] = off + r.bytes;
+            assert_eq!(end, total, "{}", p.name());
+            for (i, (a, oa)) in regs.iter().enumerate() {
+                for (b, ob) in &regs[i + 1..] {
+                    if a.bytes == 0 || b.bytes == 0 || !a.meets(b) {
+                        continue;
+                    }
+                    let apart = oa + a.bytes <= *ob || ob + b.bytes <= *oa;
+                    assert!(apart, "{}: {} and {} overlap", p.name(), a.name, b.name);
+                }
+            }
+            let head: Vec<_> = regs
+                .iter()
+                .filter(|(r, _)| r.phase == Phase::Head)
+                .collect();
+            for w in head.windows(2) {
+                assert_eq!(w[1].1, w[0].1 + w[0].0.padded(), "{}", w[1].0.name);
+            }
         }
-        assert!(seen.iter().all(|&s| s), "{}", p.name());
-        let [kept, backbone, head] = workspace::phase_bytes(&c, &CAP);
-        assert_eq!(ends[0].next_multiple_of(64), kept);
-        assert_eq!(ends[1].next_multiple_of(64), kept + backbone);
-        assert_eq!(ends[2].next_multiple_of(64), kept + head);
-        assert_eq!(kept + backbone.max(head), workspace_bytes(&c, &CAP));
     }
+}
+
+/// A buffer is handed out only at the steps it is live, and buffers live together are
+/// handed out disjoint.
+#[test]
+fn steps_hand_out_live_buffers_only() {
+    use speal_core::backbone::layout::{Kind, Steps, block_step};
+    let c = Preset::GeoTransformerKittiSmall.config();
+    let cap = Capacity::for_points(300);
+    let plan = workspace::plan(&c, &cap);
+    let mut words = vec![0u64; plan.bytes / 8 + 1];
+    let mut steps = Steps::new(bytemuck::cast_slice_mut(&mut words), plan).unwrap();
+    steps.at(block_step(0, 0, 0)).unwrap();
+    let [stem, f0] = steps.get([Kind::Stem, Kind::Features(0)]).unwrap();
+    assert!(!stem.is_empty() && !f0.is_empty());
+    assert_eq!(steps.get([Kind::Features(1)]).err(), Some(Error::Internal));
+    assert_eq!(
+        steps.get([Kind::Stem, Kind::Stem]).err(),
+        Some(Error::Internal)
+    );
+    steps.at(block_step(1, 1, 0)).unwrap();
+    assert_eq!(steps.get([Kind::Stem]).err(), Some(Error::Internal));
+    assert_eq!(steps.at(block_step(0, 0, 0)), Err(Error::Internal));
 }
 
 #[test]

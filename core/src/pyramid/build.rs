@@ -256,6 +256,40 @@ pub fn build<'w>(
     Ok(build_into(config, cap, points, carver, ref_points, src_points)?.view)
 }
 
+/// The levels alone into `points` (from [`carve_points`]), with `voxel_keys` (the
+/// `pyramid.scratch.keys` region) as scratch; the errors of [`build`]. The tables are built
+/// where they are read ([`crate::backbone::run`]).
+pub fn levels_into<'w>(
+    config: &ModelConfig,
+    cap: &Capacity,
+    points: PointRegions<'w>,
+    voxel_keys: &mut [u64],
+    ref_points: &[Point],
+    src_points: &[Point],
+) -> Result<Vec<Level<'w>, MAX_STAGES>> {
+    config.validate()?;
+    cap.validate(config)?;
+    validate_pair(config, cap, ref_points, src_points)?;
+    let l = config.num_stages();
+    let PointRegions { input, points } = points;
+    let mut levels: Vec<Level<'w>, MAX_STAGES> = Vec::new();
+    let level0 = stack_input(input, ref_points, src_points);
+    levels.push(level0).map_err(|_| STAGES)?;
+    for (s, out) in (1..l).zip(points) {
+        let prev = *levels.last().ok_or(STAGES)?;
+        let level = subsample_level(config, cap, s, prev, voxel_keys, out)?;
+        if s == 1 {
+            let k = config.matching.num_points_in_patch as u32;
+            require(&level, Shortage::FinePoints, k)?;
+        }
+        if s == l - 1 {
+            require(&level, Shortage::Superpoints, superpoints_needed(config))?;
+        }
+        levels.push(level).map_err(|_| STAGES)?;
+    }
+    Ok(levels)
+}
+
 /// A built pyramid: the levels, which live as long as their point regions, and the view with
 /// the tables, which lives as long as the table regions.
 #[derive(Debug, Clone)]
@@ -279,7 +313,6 @@ pub fn build_into<'w: 's, 's>(
     config.validate()?;
     cap.validate(config)?;
     validate_pair(config, cap, ref_points, src_points)?;
-    let l = config.num_stages();
     let Regions {
         neighbors,
         subsampling,
@@ -287,23 +320,7 @@ pub fn build_into<'w: 's, 's>(
         voxel_keys,
         scratch: mut radius,
     } = Regions::carve(config, cap, scratch)?;
-    let PointRegions { input, points } = points;
-
-    let mut levels: Vec<Level<'w>, MAX_STAGES> = Vec::new();
-    let level0 = stack_input(input, ref_points, src_points);
-    levels.push(level0).map_err(|_| STAGES)?;
-    for (s, out) in (1..l).zip(points) {
-        let prev = *levels.last().ok_or(STAGES)?;
-        let level = subsample_level(config, cap, s, prev, voxel_keys, out)?;
-        if s == 1 {
-            let k = config.matching.num_points_in_patch as u32;
-            require(&level, Shortage::FinePoints, k)?;
-        }
-        if s == l - 1 {
-            require(&level, Shortage::Superpoints, superpoints_needed(config))?;
-        }
-        levels.push(level).map_err(|_| STAGES)?;
-    }
+    let levels = levels_into(config, cap, points, voxel_keys, ref_points, src_points)?;
 
     // The voxel keys and the radius search's support entries share one region.
     radius.supports = voxel_keys;

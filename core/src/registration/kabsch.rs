@@ -139,8 +139,9 @@ pub fn weighted_kabsch(ref_points: &[Point], src_points: &[Point], weights: &[f3
 }
 
 /// R = V diag(1, 1, d) Uᵀ from the SVD H = U Σ Vᵀ (singular values descending), d = −1 when
-/// det(V Uᵀ) < 0 and +1 otherwise; the identity for H = 0, a non-finite H or no convergence.
-fn rotation(h: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+/// det(V Uᵀ) < 0 and +1 otherwise; the identity for H = 0, a non-finite H or no convergence
+/// (facts §5.6). Pure geometry: the burn reference solves its batched problems with it too.
+pub fn rotation(h: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
     let eye = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     let flat = h.iter().flatten();
     if flat.clone().all(|&x| x == 0.0) || !flat.clone().all(|x| x.is_finite()) {

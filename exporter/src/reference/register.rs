@@ -5,7 +5,7 @@ use burn::tensor::{Device, Tensor};
 use speal_core::ModelConfig;
 use speal_core::input::Point;
 use speal_core::pyramid::PyramidView;
-use speal_core::workspace::{Capacity, Carver, region_offset};
+use speal_core::workspace::{Capacity, Carver};
 
 use super::backbone::Backbone;
 use super::matching::{self, Hybrid, MatchCloud, Matching};
@@ -249,9 +249,7 @@ impl Reference {
     /// rest runs here.
     pub fn register(&self, src: &[Point], ref_points: &[Point]) -> Result<RegisterOutput> {
         let cap = Capacity::for_points(ref_points.len().max(src.len()).max(1) as u32);
-        // The pyramid's regions are the first of the engine's plan.
-        let count = speal_core::pyramid::build::region_count(&self.config);
-        let bytes = region_offset(&self.config, &cap, count);
+        let bytes = speal_core::pyramid::build::bytes(&self.config, &cap);
         let mut arena = vec![0u64; bytes / 8 + 1];
         let mut carver =
             Carver::new(bytemuck::cast_slice_mut(&mut arena)).map_err(ReferenceError::Build)?;

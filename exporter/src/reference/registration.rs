@@ -4,7 +4,8 @@
 //! The P patch pairs are batched. The Sinkhorn iteration runs literally in the log domain
 //! (max-shifted log-sum-exp, u then v, 100 iterations by default) in f64, so that it is the
 //! converged value of the facts' iteration without f32 accumulation; everything else is f32
-//! as in the original, except the Kabsch sums (f64) and the 3×3 SVD (nalgebra, f64).
+//! as in the original, except the Kabsch sums (f64) and the 3×3 rotation (core's pure-geometry
+//! `kabsch::rotation`, an f64 SVD).
 //!
 //! Edge rules are the engine's (`speal_core::registration`): a pair without a valid slot on a
 //! side gets `Q = −1e12` and no correspondences; row/column top-k ties go to the lower slot;
@@ -13,9 +14,9 @@
 //! or an SVD that does not converge.
 
 use burn::tensor::{Bool, DType, Device, Int, Tensor};
-use nalgebra::{Matrix3, Vector3};
 use speal_core::ModelConfig;
 use speal_core::input::Point;
+use speal_core::registration::kabsch;
 
 use super::select::{
     read_bool, read_f32, read_f64, tensor_bool, tensor_f32, tensor_f64, tensor_int, top_k_mask,
@@ -222,35 +223,6 @@ fn select_correspondences(
     hit.bool_and(valid)
 }
 
-/// `R = V diag(1, 1, d) Uᵀ` from the SVD `H = U Σ Vᵀ`, `d = −1` exactly when
-/// `det(V Uᵀ) < 0`; the identity for `H = 0`, a non-finite `H` or no convergence.
-fn rotation(h: &[f64]) -> [[f64; 3]; 3] {
-    let eye = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    if h.iter().all(|&x| x == 0.0) || !h.iter().all(|x| x.is_finite()) {
-        return eye;
-    }
-    let m = Matrix3::from_row_slice(h);
-    let Some(svd) = m.try_svd(true, true, f64::EPSILON, 10_000) else {
-        return eye;
-    };
-    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
-        return eye;
-    };
-    let v = v_t.transpose();
-    let d = if (v * u.transpose()).determinant() < 0.0 {
-        -1.0
-    } else {
-        1.0
-    };
-    let r = v * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose();
-    let out: [[f64; 3]; 3] = std::array::from_fn(|a| std::array::from_fn(|b| r[(a, b)]));
-    if out.iter().flatten().all(|x| x.is_finite()) {
-        out
-    } else {
-        eye
-    }
-}
-
 /// Weighted Kabsch (facts §5.6) of a batch of problems `(ref points, src points, weights)`,
 /// zero-padded to a common length with zero weights (as the original batches hypotheses):
 /// `w̄ = max(w, 0) / (Σw + 1e-5)`, centroids, `H = Σ w̄ (y − ȳ)(x − x̄)ᵀ` in f64 tensors, the
@@ -300,7 +272,10 @@ pub fn weighted_kabsch(
     let yc = read_f64(yc, "src centroids")?;
     Ok((0..b)
         .map(|i| {
-            let r = rotation(&h[i * 9..(i + 1) * 9]);
+            let hi = &h[i * 9..(i + 1) * 9];
+            let r = kabsch::rotation(&std::array::from_fn(|a| {
+                std::array::from_fn(|b| hi[a * 3 + b])
+            }));
             let mut t = IDENTITY;
             for a in 0..3 {
                 let ry: f64 = (0..3).map(|c| r[a][c] * yc[i * 3 + c]).sum();
