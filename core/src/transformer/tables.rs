@@ -12,6 +12,38 @@ use crate::transformer::geometry::positional_encoding;
 /// Rows of `PE` encoded at a time while a table is built.
 pub const TABLE_CHUNK: usize = 64;
 
+/// `a·b + c` as the fused row kernel evaluates it (spec §3.6): rounded twice ([`Unfused`],
+/// every target) or once ([`Fused`], std x86-64 hosts with FMA). The two differ by rounding
+/// alone.
+pub(crate) trait MulAdd {
+    /// `a·b + c`.
+    fn mul_add(a: f32, b: f32, c: f32) -> f32;
+}
+
+/// `a·b + c` with the product rounded before the sum.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Unfused;
+
+impl MulAdd for Unfused {
+    #[inline(always)]
+    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+        a * b + c
+    }
+}
+
+/// `a·b + c` rounded once (a fused multiply-add instruction where the caller enables FMA).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Fused;
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+impl MulAdd for Fused {
+    #[inline(always)]
+    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+        a.mul_add(b, c)
+    }
+}
+
 /// `proj(PE(x))` on a uniform grid `x_t = x0 + t·h`, `t < n`, read by linear interpolation.
 #[derive(Debug, Clone, Copy)]
 pub struct Table<'w> {
@@ -149,7 +181,7 @@ pub(crate) struct Tables<'w> {
 /// is in L1): `scores[j·H + h] += up_h · g[j]`; `g` is then only one row of scratch (its first
 /// `d` floats), as `r^p` is not needed afterwards.
 #[inline(always)]
-fn fill_rows_generic(
+fn fill_rows_generic<M: MulAdd>(
     t: &Tables<'_>,
     sc: &Scales,
     scalars: &[f32],
@@ -160,7 +192,7 @@ fn fill_rows_generic(
     if let Some(rs) = rs.as_deref_mut()
         && fused_fits(sc, d, rs.heads)
     {
-        fused_rows(t, sc, scalars, d, rs, g);
+        fused_rows::<M>(t, sc, scalars, d, rs, g);
         return;
     }
     let st = sc.stride();
@@ -234,11 +266,11 @@ fn lerp_lanes(cell: &(&[f32], &[f32], f32), c: usize, out: &mut [f32; LANES]) {
 
 /// The scoring path of [`fill_rows_generic`] with every per-key step fused over one register
 /// of channels: the interpolations, the reduction and the head dot products stay in
-/// registers. Same operations in the same order
-/// as the unfused path, so the same results. Dispatches on the head count so the per-head
-/// accumulators are registers.
+/// registers. Same operations in the same order as the unfused path, so the same results up
+/// to the rounding of `M`'s multiply-adds (the three-neighbour kernel [`fused_gse3`] and the
+/// distance tables). Dispatches on the head count so the per-head accumulators are registers.
 #[inline(always)]
-fn fused_rows(
+fn fused_rows<M: MulAdd>(
     t: &Tables<'_>,
     sc: &Scales,
     scalars: &[f32],
@@ -247,15 +279,15 @@ fn fused_rows(
     spare: &mut [f32],
 ) {
     match (rs.heads, sc.mean_a) {
-        (1, false) => fused_gse::<1, false>(t, sc, scalars, d, rs, spare),
-        (2, false) => fused_gse::<2, false>(t, sc, scalars, d, rs, spare),
-        (4, false) => fused_gse::<4, false>(t, sc, scalars, d, rs, spare),
-        (8, false) => fused_gse::<8, false>(t, sc, scalars, d, rs, spare),
-        (1, true) => fused_gse::<1, true>(t, sc, scalars, d, rs, spare),
-        (2, true) => fused_gse::<2, true>(t, sc, scalars, d, rs, spare),
-        (4, true) => fused_gse::<4, true>(t, sc, scalars, d, rs, spare),
-        (8, true) => fused_gse::<8, true>(t, sc, scalars, d, rs, spare),
-        _ => fused_gse_any(t, sc, scalars, d, rs),
+        (1, false) => fused_gse::<1, false, M>(t, sc, scalars, d, rs, spare),
+        (2, false) => fused_gse::<2, false, M>(t, sc, scalars, d, rs, spare),
+        (4, false) => fused_gse::<4, false, M>(t, sc, scalars, d, rs, spare),
+        (8, false) => fused_gse::<8, false, M>(t, sc, scalars, d, rs, spare),
+        (1, true) => fused_gse::<1, true, M>(t, sc, scalars, d, rs, spare),
+        (2, true) => fused_gse::<2, true, M>(t, sc, scalars, d, rs, spare),
+        (4, true) => fused_gse::<4, true, M>(t, sc, scalars, d, rs, spare),
+        (8, true) => fused_gse::<8, true, M>(t, sc, scalars, d, rs, spare),
+        _ => fused_gse_any::<M>(t, sc, scalars, d, rs),
     }
 }
 
@@ -312,7 +344,7 @@ fn interleave<const H: usize>(up: &[f32], d: usize, out: &mut [f32]) {
 /// head products run over lock-step chunk iterators, with the heads' folded queries
 /// interleaved per register (`upi`, [`interleave`]).
 #[inline(always)]
-fn fused_gse3<const H: usize, const MEAN: bool>(
+fn fused_gse3<const H: usize, const MEAN: bool, M: MulAdd>(
     t: &Tables<'_>,
     sc: &Scales,
     scalars: &[f32],
@@ -344,9 +376,9 @@ fn fused_gse3<const H: usize, const MEAN: bool>(
         for ((((a0, b0), (a1, b1)), (a2, b2)), u) in rows {
             let mut e = [0.0f32; LANES];
             for l in 0..LANES {
-                let v0 = a0[l] + f0 * (b0[l] - a0[l]);
-                let v1 = a1[l] + f1 * (b1[l] - a1[l]);
-                let v2 = a2[l] + f2 * (b2[l] - a2[l]);
+                let v0 = M::mul_add(f0, b0[l] - a0[l], a0[l]);
+                let v1 = M::mul_add(f1, b1[l] - a1[l], a1[l]);
+                let v2 = M::mul_add(f2, b2[l] - a2[l], a2[l]);
                 e[l] = if MEAN {
                     (v0 + v1 + v2) * inv_k
                 } else {
@@ -356,7 +388,7 @@ fn fused_gse3<const H: usize, const MEAN: bool>(
             }
             for (a, u) in acc.iter_mut().zip(u.chunks_exact(LANES)) {
                 for l in 0..LANES {
-                    a[l] += u[l] * e[l];
+                    a[l] = M::mul_add(u[l], e[l], a[l]);
                 }
             }
         }
@@ -368,23 +400,42 @@ fn fused_gse3<const H: usize, const MEAN: bool>(
     }
 }
 
-/// `f[h·n + t] = Σ_k phi_t[k·n + t] · v[h·m + k]`: the per-head scalar distance tables of one
-/// query row ([`DistanceScores`]), sixteen grid entries at a time.
+/// `f[h·n + t] = Σ_k phi_t[k·n + t] · v[h·m + k]` for the grid entries `t < len`: the per-head
+/// scalar distance tables of one query row ([`DistanceScores`]), [`SPAN`] grid entries at a
+/// time (then sixteen), each entry's sum in the order of `k`.
 #[inline(always)]
-fn scalar_tables<const H: usize>(ds: &mut DistanceScores<'_>, n: usize) {
+fn scalar_tables<const H: usize, M: MulAdd>(ds: &mut DistanceScores<'_>, n: usize, len: usize) {
     let m = ds.m;
     let phi = &ds.phi_t[..m * n];
     let v = &ds.v[..H * m];
     let f = &mut ds.f[..H * n];
-    let full = n - n % LANES;
-    for t0 in (0..full).step_by(LANES) {
+    let len = len.min(n);
+    let wide = len - len % SPAN;
+    for t0 in (0..wide).step_by(SPAN) {
+        let mut acc = [[0.0f32; SPAN]; H];
+        for k in 0..m {
+            let p = &phi[k * n + t0..k * n + t0 + SPAN];
+            for (h, a) in acc.iter_mut().enumerate() {
+                let c = v[h * m + k];
+                for l in 0..SPAN {
+                    a[l] = M::mul_add(p[l], c, a[l]);
+                }
+            }
+        }
+        for (h, a) in acc.iter().enumerate() {
+            f[h * n + t0..h * n + t0 + SPAN].copy_from_slice(a);
+        }
+    }
+    let full = wide + (len - wide).div_ceil(LANES) * LANES;
+    let full = if full > n { n - n % LANES } else { full };
+    for t0 in (wide..full).step_by(LANES) {
         let mut acc = [[0.0f32; LANES]; H];
         for k in 0..m {
             let p = &phi[k * n + t0..k * n + t0 + LANES];
             for (h, a) in acc.iter_mut().enumerate() {
                 let c = v[h * m + k];
                 for l in 0..LANES {
-                    a[l] += p[l] * c;
+                    a[l] = M::mul_add(p[l], c, a[l]);
                 }
             }
         }
@@ -392,15 +443,22 @@ fn scalar_tables<const H: usize>(ds: &mut DistanceScores<'_>, n: usize) {
             f[h * n + t0..h * n + t0 + LANES].copy_from_slice(a);
         }
     }
-    for t in full..n {
+    for t in full.max(wide)..len {
         for h in 0..H {
-            f[h * n + t] = (0..m).map(|k| phi[k * n + t] * v[h * m + k]).sum();
+            let mut a = 0.0f32;
+            for k in 0..m {
+                a = M::mul_add(phi[k * n + t], v[h * m + k], a);
+            }
+            f[h * n + t] = a;
         }
     }
 }
 
+/// Grid entries per step of [`scalar_tables`].
+const SPAN: usize = 4 * LANES;
+
 #[inline(always)]
-fn fused_gse<const H: usize, const MEAN: bool>(
+fn fused_gse<const H: usize, const MEAN: bool, M: MulAdd>(
     t: &Tables<'_>,
     sc: &Scales,
     scalars: &[f32],
@@ -409,7 +467,12 @@ fn fused_gse<const H: usize, const MEAN: bool>(
     spare: &mut [f32],
 ) {
     if let Some(ds) = rs.dist.as_mut() {
-        scalar_tables::<H>(ds, t.dist.n);
+        // Only the entries this row's distances read: up to the cell of the largest one
+        // (`cell` is monotone; a NaN reads cell 0).
+        let st = sc.stride();
+        let far = scalars.chunks_exact(st).fold(0.0f32, |a, x| a.max(x[0]));
+        let used = t.dist.cell(far).0 + 2;
+        scalar_tables::<H, M>(ds, t.dist.n, used);
     }
     let dist_f = rs.dist.as_ref().map(|ds| &ds.f[..H * t.dist.n]);
     let st = sc.stride();
@@ -422,7 +485,7 @@ fn fused_gse<const H: usize, const MEAN: bool>(
         && spare.len() >= H * d
     {
         interleave::<H>(up, d, &mut spare[..H * d]);
-        fused_gse3::<H, MEAN>(t, sc, scalars, d, &spare[..H * d], f, rs.scores);
+        fused_gse3::<H, MEAN, M>(t, sc, scalars, d, &spare[..H * d], f, rs.scores);
         return;
     }
     if let Some(f) = dist_f {
@@ -480,7 +543,13 @@ fn fused_gse<const H: usize, const MEAN: bool>(
     }
 }
 
-fn fused_gse_any(t: &Tables<'_>, sc: &Scales, scalars: &[f32], d: usize, rs: &mut RowScores<'_>) {
+fn fused_gse_any<M: MulAdd>(
+    t: &Tables<'_>,
+    sc: &Scales,
+    scalars: &[f32],
+    d: usize,
+    rs: &mut RowScores<'_>,
+) {
     // Rare layouts (more than 8 heads, or a head count not a power of two): one head at a
     // time through the same kernel.
     let heads = rs.heads;
@@ -498,9 +567,9 @@ fn fused_gse_any(t: &Tables<'_>, sc: &Scales, scalars: &[f32], d: usize, rs: &mu
             };
             let x = &scalars[j * sc.stride()..(j + 1) * sc.stride()];
             if sc.mean_a {
-                fused_gse::<1, true>(t, sc, x, d, &mut sub, &mut []);
+                fused_gse::<1, true, M>(t, sc, x, d, &mut sub, &mut []);
             } else {
-                fused_gse::<1, false>(t, sc, x, d, &mut sub, &mut []);
+                fused_gse::<1, false, M>(t, sc, x, d, &mut sub, &mut []);
             }
             rs.scores[j * heads + h] = one[0];
         }
@@ -552,8 +621,9 @@ impl RowScores<'_> {
 }
 
 /// [`fill_rows_generic`] compiled for the widest vector unit the host has. The arithmetic is
-/// the same expression tree in every variant (no contraction into fused multiply-adds), so
-/// the results are bit-identical; only the vector width differs.
+/// the same expression tree in every variant, except that hosts with FMA evaluate the fused
+/// kernel's multiply-adds with one rounding ([`Fused`]); elsewhere the results are
+/// bit-identical and only the vector width differs.
 pub(crate) fn fill_rows(
     t: &Tables<'_>,
     sc: &Scales,
@@ -564,17 +634,18 @@ pub(crate) fn fill_rows(
 ) {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: AVX-512F is present (checked just above); the function has no other
-            // precondition.
+        let fma = std::arch::is_x86_feature_detected!("fma");
+        if fma && std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512F and FMA are present (checked just above); the function has no
+            // other precondition.
             #[allow(unsafe_code)]
             unsafe {
                 wide::fill_rows_avx512(t, sc, scalars, d, g, rs)
             };
             return;
         }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 is present (checked just above); no other precondition.
+        if fma && std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 and FMA are present (checked just above); no other precondition.
             #[allow(unsafe_code)]
             unsafe {
                 wide::fill_rows_avx2(t, sc, scalars, d, g, rs)
@@ -582,15 +653,15 @@ pub(crate) fn fill_rows(
             return;
         }
     }
-    fill_rows_generic(t, sc, scalars, d, g, rs)
+    fill_rows_generic::<Unfused>(t, sc, scalars, d, g, rs)
 }
 
 /// Wide-vector builds of the row kernel for std x86-64 hosts (selected at run time).
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod wide {
-    use super::{RowScores, Scales, Tables, fill_rows_generic};
+    use super::{Fused, RowScores, Scales, Tables, fill_rows_generic};
 
-    #[target_feature(enable = "avx512f")]
+    #[target_feature(enable = "avx512f,fma")]
     pub(super) fn fill_rows_avx512(
         t: &Tables<'_>,
         sc: &Scales,
@@ -599,10 +670,10 @@ mod wide {
         g: &mut [f32],
         rs: Option<&mut RowScores<'_>>,
     ) {
-        fill_rows_generic(t, sc, scalars, d, g, rs)
+        fill_rows_generic::<Fused>(t, sc, scalars, d, g, rs)
     }
 
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,fma")]
     pub(super) fn fill_rows_avx2(
         t: &Tables<'_>,
         sc: &Scales,
@@ -611,6 +682,6 @@ mod wide {
         g: &mut [f32],
         rs: Option<&mut RowScores<'_>>,
     ) {
-        fill_rows_generic(t, sc, scalars, d, g, rs)
+        fill_rows_generic::<Fused>(t, sc, scalars, d, g, rs)
     }
 }
