@@ -338,9 +338,7 @@ fn row_scalars_lanes(
     let knn = &geo.angle_knn[i * sc.k..(i + 1) * sc.k];
     let skeleton = &geo.tokens[geo.superpoints..];
     let store = |out: &mut [f32], j0: usize, n: usize, col: usize, v: &[f32; LANES]| {
-        for (t, &x) in v.iter().enumerate().take(n) {
-            out[(j0 + t) * st + col] = x;
-        }
+        store_column(out, st, j0, n, col, v)
     };
     let mut j0 = 0;
     while j0 < l {
@@ -392,6 +390,15 @@ fn row_scalars_lanes(
         j0 += n;
     }
     Ok(())
+}
+
+/// `out[(j0 + t)·st + col] = v[t]` for `t < n`: one column of a block of keys' scalars.
+#[inline(always)]
+fn store_column(out: &mut [f32], st: usize, j0: usize, n: usize, col: usize, v: &[f32; LANES]) {
+    let rows = out[j0 * st..(j0 + n) * st].chunks_exact_mut(st);
+    for (row, &x) in rows.zip(v) {
+        row[col] = x;
+    }
 }
 
 /// [`row_scalars`] for a mode: the exact mode uses libm's `atan2f` (the official angles), the
