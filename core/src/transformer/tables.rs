@@ -12,8 +12,8 @@ use crate::transformer::geometry::positional_encoding;
 /// Rows of `PE` encoded at a time while a table is built.
 pub const TABLE_CHUNK: usize = 64;
 
-/// `a·b + c` as the fused row kernel evaluates it (spec §3.6): rounded twice ([`Unfused`],
-/// every target) or once ([`Fused`], std x86-64 hosts with FMA). The two differ by rounding
+/// `a·b + c` as the fused row kernel evaluates it (spec §3.6): rounded twice (`Unfused`,
+/// every target) or once (`Fused`, std x86-64 hosts with FMA). The two differ by rounding
 /// alone.
 pub(crate) trait MulAdd {
     /// `a·b + c`.
@@ -622,7 +622,7 @@ impl RowScores<'_> {
 
 /// [`fill_rows_generic`] compiled for the widest vector unit the host has. The arithmetic is
 /// the same expression tree in every variant, except that hosts with FMA evaluate the fused
-/// kernel's multiply-adds with one rounding ([`Fused`]); elsewhere the results are
+/// kernel's multiply-adds with one rounding (`Fused`); elsewhere the results are
 /// bit-identical and only the vector width differs.
 pub(crate) fn fill_rows(
     t: &Tables<'_>,
