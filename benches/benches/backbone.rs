@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use criterion::{Criterion, criterion_group, criterion_main};
 use speal_benches::{backbone_flops, bench_pair};
 use speal_core::tensor::DType;
-use speal_core::workspace::{Capacity, Carver, workspace_bytes};
+use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Model, ModelConfig, backbone, pyramid};
 use speal_exporter::blob::{AlignedBytes, blob_from_fn};
 use speal_exporter::import::{StateDict, TensorData};
@@ -42,7 +42,7 @@ fn bench(c: &mut Criterion) {
 
     // Size the workspace for exactly this input: level counts from a first build.
     let loose = Capacity::for_points(r.len().max(s.len()) as u32);
-    let mut arena = vec![0u64; workspace_bytes(&config, &loose) / 8 + 1];
+    let mut arena = vec![0u64; pyramid::build::bytes(&config, &loose) / 8 + 1];
     let counts: Vec<u32> = {
         let mut carver = Carver::new(bytemuck::cast_slice_mut(&mut arena)).unwrap();
         let pyr = pyramid::build::build(&config, &loose, &mut carver, &r, &s).unwrap();

@@ -12,7 +12,7 @@ use speal_benches::bench_pair;
 use speal_core::input::Point;
 use speal_core::tensor::DType;
 use speal_core::transformer::{self, CloudInput, EmbeddingMode};
-use speal_core::workspace::{Capacity, Carver, workspace_bytes};
+use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Model, ModelConfig, pyramid, skeleton};
 use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::{StateDict, TensorData as StateTensor};
@@ -64,7 +64,7 @@ fn random_model(config: &ModelConfig, seed: u64) -> (AlignedBytes, StateDict) {
 fn superpoints(config: &ModelConfig) -> [Vec<Point>; 2] {
     let (r, s) = bench_pair();
     let cap = Capacity::for_points(r.len().max(s.len()) as u32);
-    let mut arena = vec![0u64; workspace_bytes(config, &cap) / 8 + 1];
+    let mut arena = vec![0u64; pyramid::build::bytes(config, &cap) / 8 + 1];
     let mut carver = Carver::new(bytemuck::cast_slice_mut(&mut arena)).unwrap();
     let pyr = pyramid::build::build(config, &cap, &mut carver, &r, &s).unwrap();
     let last = pyr.levels[config.num_stages() - 1];

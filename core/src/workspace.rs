@@ -79,8 +79,9 @@ impl Capacity {
         c
     }
 
-    /// `points` per cloud at level 0 and `⌈points · (den/num)^s⌉` at level s: the planning rule
-    /// [`geometric`](Self::geometric) with a rational divisor `num/den`. At 5/2 it holds the
+    /// `points` per cloud at level 0 and `⌈n_{s−1} · den/num⌉` at level s: the planning rule
+    /// [`geometric`](Self::geometric) with a rational divisor `num/den` (≥ 1; anything else is
+    /// read as 1). At 5/2 it holds the
     /// subsampling measured on the shared KITTI benchmark pair (2.27–2.64× per level, 37.9×
     /// from level 0 to 4, against 39.1× planned).
     pub const fn geometric_ratio(points: u32, num: u32, den: u32) -> Capacity {
@@ -90,13 +91,11 @@ impl Capacity {
         } else {
             (num as u64, den as u64)
         };
-        // n_s = ⌈n_{s−1} · den / num⌉ would round at every level; use the exact power.
-        let (mut pn, mut pd) = (1u64, 1u64);
+        // n_s = ⌈n_{s−1} · den / num⌉: rounding up at every level only adds room.
+        let mut n = points as u64;
         let mut s = 1;
         while s < MAX_STAGES {
-            pn = pn.saturating_mul(den);
-            pd = pd.saturating_mul(num);
-            let n = (points as u64).saturating_mul(pn).div_ceil(pd);
+            n = n.saturating_mul(den).div_ceil(num);
             c.level_points[s] = if n == 0 { 1 } else { n as u32 };
             s += 1;
         }

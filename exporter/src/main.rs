@@ -47,9 +47,10 @@ struct InfoArgs {
     /// Capacity: input points per cloud.
     #[arg(long, default_value_t = 20_000)]
     max_points: u32,
-    /// Capacity: level s holds at most ⌈max-points / divisor^s⌉ points per cloud.
-    #[arg(long, default_value_t = 2)]
-    level_divisor: u32,
+    /// Capacity: level s holds at most ⌈max-points / divisor^s⌉ points per cloud; a whole
+    /// number, a decimal (`2.5`) or a fraction (`5/2`) ≥ 1.
+    #[arg(long, default_value = "2", value_parser = parse_divisor)]
+    level_divisor: (u32, u32),
     /// Capacity: points per cloud at levels 1.. (comma-separated; overrides the divisor rule).
     #[arg(long, value_delimiter = ',')]
     level_points: Vec<u32>,
@@ -216,8 +217,34 @@ fn run_export(a: ExportArgs) -> ExitCode {
     }
 }
 
+/// A level divisor `num/den` from `N`, `N.D` or `N/D`.
+fn parse_divisor(text: &str) -> Result<(u32, u32), String> {
+    let bad = || format!("not a divisor ≥ 1: {text:?} (use e.g. 2, 2.5 or 5/2)");
+    let (num, den) = if let Some((n, d)) = text.split_once('/') {
+        let n: u32 = n.trim().parse().map_err(|_| bad())?;
+        let d: u32 = d.trim().parse().map_err(|_| bad())?;
+        (n, d)
+    } else if let Some((whole, frac)) = text.split_once('.') {
+        if frac.is_empty() || frac.len() > 6 || !frac.bytes().all(|b| b.is_ascii_digit()) {
+            return Err(bad());
+        }
+        let den = 10u32.pow(frac.len() as u32);
+        let whole: u32 = whole.trim().parse().map_err(|_| bad())?;
+        let frac: u32 = frac.parse().map_err(|_| bad())?;
+        let num = whole.checked_mul(den).and_then(|w| w.checked_add(frac));
+        (num.ok_or_else(bad)?, den)
+    } else {
+        (text.trim().parse().map_err(|_| bad())?, 1)
+    };
+    if den == 0 || num < den {
+        return Err(bad());
+    }
+    Ok((num, den))
+}
+
 fn run_info(a: InfoArgs) -> ExitCode {
-    let mut cap = Capacity::geometric(a.max_points, a.level_divisor);
+    let (num, den) = a.level_divisor;
+    let mut cap = Capacity::geometric_ratio(a.max_points, num, den);
     for (i, &n) in a.level_points.iter().enumerate() {
         if i + 1 >= cap.level_points.len() {
             eprintln!("speal info: --level-points has more entries than pyramid levels");
@@ -243,4 +270,19 @@ fn run_info(a: InfoArgs) -> ExitCode {
         println!("C header: {}", path.display());
     }
     ExitCode::SUCCESS
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_divisor;
+
+    #[test]
+    fn level_divisors_parse() {
+        assert_eq!(parse_divisor("2"), Ok((2, 1)));
+        assert_eq!(parse_divisor("2.5"), Ok((25, 10)));
+        assert_eq!(parse_divisor("5/2"), Ok((5, 2)));
+        for bad in ["0.5", "1/2", "2/0", "x", "2.", "2.5.1", "-3", ""] {
+            assert!(parse_divisor(bad).is_err(), "{bad}");
+        }
+    }
 }

@@ -675,7 +675,9 @@ fn check(
 
     let device = plain_device();
     let reference = Reference::load(config, state, &device).unwrap();
-    let mut arena = vec![0u64; workspace_bytes(config, &cap) / 8 + 1];
+    let bytes = speal_core::pyramid::build::bytes(config, &cap)
+        + speal_core::backbone::plan::bytes(config, &cap);
+    let mut arena = vec![0u64; bytes / 8 + 1];
     let mut carver = Carver::new(bytemuck::cast_slice_mut(&mut arena)).unwrap();
     let pyramid = speal_core::pyramid::build(config, &cap, &mut carver, r, src).unwrap();
     let model_weights = model.weights();
@@ -1470,7 +1472,7 @@ fn reference_refuses_bad_input_with_typed_errors() {
     // A valid pair first: the pyramid built for the reference equals the engine's.
     let out = reference.register(&s, &r).unwrap();
     let cap = Capacity::for_points(800);
-    let mut arena = vec![0u64; workspace_bytes(&config, &cap) / 8 + 1];
+    let mut arena = vec![0u64; speal_core::pyramid::build::bytes(&config, &cap) / 8 + 1];
     let mut carver = Carver::new(bytemuck::cast_slice_mut(&mut arena)).unwrap();
     let pyramid = speal_core::pyramid::build(&config, &cap, &mut carver, &r, &s).unwrap();
     assert_eq!(out, reference.register_pyramid(&pyramid).unwrap());

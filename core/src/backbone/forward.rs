@@ -516,7 +516,7 @@ fn residual(
         .get_mut(..nq * c_out)
         .ok_or(Error::Internal)?;
     for (d, &v) in dst.iter_mut().zip(y.iter()) {
-        *d = v + *d;
+        *d += v;
     }
     leaky_relu(dst);
     Ok(())
