@@ -29,16 +29,8 @@ pub const MASKED: f64 = -1e12;
 /// Eps of the Kabsch weight normalisation `w / (Σw + eps)` (facts §5.6).
 pub const WEIGHT_EPS: f64 = 1e-5;
 
-/// A rigid transform `[R t; 0 1]`, row-major, mapping src into ref.
-pub type Transform = [[f32; 4]; 4];
-
-/// The identity transform.
-pub const IDENTITY: Transform = [
-    [1.0, 0.0, 0.0, 0.0],
-    [0.0, 1.0, 0.0, 0.0],
-    [0.0, 0.0, 1.0, 0.0],
-    [0.0, 0.0, 0.0, 1.0],
-];
+/// The engine's transform type (`[R t; 0 1]`, row-major, mapping src into ref) and identity.
+pub use speal_core::registration::kabsch::{IDENTITY, Transform};
 
 /// The fine points of one cloud and their raw features `[N_f, c]`.
 #[derive(Debug, Clone)]
