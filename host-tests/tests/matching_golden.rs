@@ -10,25 +10,13 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use speal_core::input::Point;
 use speal_core::matching::{self, CorrKind, MatchInput, plan};
 use speal_core::transformer::geometry::{expanded_distance, sq_norms};
 use speal_core::workspace::{Capacity, Carver};
-use speal_host_tests::golden::{Golden, Npz};
+use speal_host_tests::golden::{Golden, split_level};
 use speal_host_tests::golden_config;
 
 const CASES: [&str; 2] = ["geotransformer_kitti_small", "geotransformer_3dmatch_small"];
-
-fn points(a: &[f32]) -> Vec<Point> {
-    a.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
-}
-
-/// The rows of `points_{level}` split into `[ref, src]` by `lengths_{level}`.
-fn split_level(inputs: &Npz, level: usize) -> [Vec<Point>; 2] {
-    let all = points(inputs.get(&format!("points_{level}")).f32());
-    let n_ref = inputs.get(&format!("lengths_{level}")).i64()[0] as usize;
-    [all[..n_ref].to_vec(), all[n_ref..].to_vec()]
-}
 
 fn check_case(case: &str) {
     let g = Golden::case(case);

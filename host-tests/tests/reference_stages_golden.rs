@@ -15,45 +15,23 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use speal_core::input::Point;
 use speal_core::transformer::geometry::{expanded_sq_distance, sq_norms};
 use speal_exporter::import::read_safetensors;
 use speal_exporter::reference::burn::tensor::{Tensor, TensorData};
 use speal_exporter::reference::matching::{partition, superpoint_matching};
 use speal_exporter::reference::registration::{self, FineCloud, Transform};
 use speal_exporter::reference::{Reference, plain_device};
-use speal_host_tests::golden::{Golden, Npz};
+use speal_host_tests::golden::{self, Golden, flat, points, split_level};
 use speal_host_tests::golden_config;
 use speal_host_tests::kabsch::{determined, rms};
 
 const TOL: f32 = 1e-4;
-const CASES: [&str; 2] = ["geotransformer_kitti_small", "geotransformer_3dmatch_small"];
 
-fn points(a: &[f32]) -> Vec<Point> {
-    a.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
-}
-
-fn split_level(inputs: &Npz, level: usize) -> [Vec<Point>; 2] {
-    let all = points(inputs.get(&format!("points_{level}")).f32());
-    let n_ref = inputs.get(&format!("lengths_{level}")).i64()[0] as usize;
-    [all[..n_ref].to_vec(), all[n_ref..].to_vec()]
-}
-
-/// Worst error in units of max(1, |want|); fails past `TOL`.
+/// [`golden::worst`] at `TOL`.
 fn worst(name: &str, got: &[f32], want: &[f32]) -> f32 {
-    assert_eq!(got.len(), want.len(), "{name}: length");
-    let mut w = 0.0f32;
-    for (i, (&g, &x)) in got.iter().zip(want).enumerate() {
-        let err = (g - x).abs() / x.abs().max(1.0);
-        assert!(err <= TOL, "{name}[{i}]: {g} vs {x} (error {err:.2e})");
-        w = w.max(err);
-    }
-    w
+    golden::worst(name, got, want, TOL)
 }
-
-fn flat(t: &Transform) -> Vec<f32> {
-    t.iter().flatten().copied().collect()
-}
+const CASES: [&str; 2] = ["geotransformer_kitti_small", "geotransformer_3dmatch_small"];
 
 fn tensor2(
     v: &[f32],

@@ -14,25 +14,14 @@ use speal_core::registration::{
 use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Error, Model};
 use speal_exporter::blob::AlignedBytes;
-use speal_host_tests::golden::{Golden, Npz};
+use speal_host_tests::golden::{self, Golden, Npz, flat};
 use speal_host_tests::{golden_blob, golden_config};
 
 const TOL: f32 = 1e-4;
 
-/// Worst error of `got` against `want` in units of max(1, |want|); fails past `TOL`.
+/// [`golden::worst`] at `TOL`.
 fn worst(name: &str, got: &[f32], want: &[f32]) -> f32 {
-    assert_eq!(got.len(), want.len(), "{name}: length");
-    let mut w = 0.0f32;
-    for (i, (&g, &x)) in got.iter().zip(want).enumerate() {
-        let err = (g - x).abs() / x.abs().max(1.0);
-        assert!(err <= TOL, "{name}[{i}]: {g} vs {x} (error {err:.2e})");
-        w = w.max(err);
-    }
-    w
-}
-
-fn flat(t: &Transform) -> Vec<f32> {
-    t.iter().flatten().copied().collect()
+    golden::worst(name, got, want, TOL)
 }
 
 /// Weighted RMS residual sqrt(Σ w̄ ‖x − T y‖² / Σ w̄) in f64, w̄ = w / (Σw + 1e-5).

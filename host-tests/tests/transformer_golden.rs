@@ -13,21 +13,10 @@ use speal_core::transformer::{self, CloudInput, EmbeddingMode, Observed, plan};
 use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Error, Model};
 use speal_exporter::blob::AlignedBytes;
-use speal_host_tests::golden::{Golden, Npz};
+use speal_host_tests::golden::{Golden, Npz, worst};
 use speal_host_tests::{golden_blob, golden_config};
 
 const CASES: [&str; 2] = ["geotransformer_kitti_small", "geotransformer_3dmatch_small"];
-
-fn worst(name: &str, got: &[f32], want: &[f32], tol: f32) -> f32 {
-    assert_eq!(got.len(), want.len(), "{name}: length");
-    let mut w = 0.0f32;
-    for (i, (&g, &x)) in got.iter().zip(want).enumerate() {
-        let err = (g - x).abs() / x.abs().max(1.0);
-        assert!(err <= tol, "{name}[{i}]: {g} vs {x} (error {err:.2e})");
-        w = w.max(err);
-    }
-    w
-}
 
 struct Case {
     config: speal_core::ModelConfig,
