@@ -147,6 +147,7 @@ fn embedding_rows_match_official() {
                 let l = tokens.len();
                 let k = config.transformer.angle_k as usize;
                 let (mut sq, mut knn, mut rho) = (vec![0f32; l], vec![0u32; l * k], vec![0f32; l]);
+                let mut lanes = vec![0f32; 3 * l];
                 let (mut si, mut sk) = (vec![0u32; k + 1], vec![0f32; k + 1]);
                 let mut div = vec![0f32; d / 2];
                 let div = widen_div_term(&model.weights().transformer, d, &mut div).unwrap();
@@ -161,12 +162,14 @@ fn embedding_rows_match_official() {
                         skel_knn: &mut [],
                         rho: &mut rho,
                         rho_pe: &mut [],
+                        lanes: &mut lanes,
                     },
                     (&mut si, &mut sk),
                 )
                 .unwrap();
                 let mut tables = vec![0f32; table_elems(&config)];
                 let mut scalars = vec![0f32; l * scalar_stride(&config)];
+                let (mut cells, mut fractions) = (vec![0u32; (1 + k) * l], vec![0f32; (1 + k) * l]);
                 let (mut pe, mut proj, mut acc) = (
                     vec![0f32; l.max(64) * d],
                     vec![0f32; l * d],
@@ -182,6 +185,8 @@ fn embedding_rows_match_official() {
                         div_term: div,
                         tables: &mut tables,
                         scalars: &mut scalars,
+                        cells: &mut cells,
+                        fractions: &mut fractions,
                         exact: ExactBuffers {
                             pe: &mut pe,
                             proj: &mut proj,

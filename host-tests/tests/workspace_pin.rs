@@ -18,13 +18,13 @@ fn preset_workspace_bytes_are_pinned() {
     // second block (the skip features of levels 1–3, level 4's output and unary2 product).
     let pinned: &[(Preset, usize, usize)] = &[
         (Preset::GeoTransformerKitti, 111_951_936, 62_838_016),
-        (Preset::GeoTransformer3DMatch, 91_237_568, 56_927_232),
+        (Preset::GeoTransformer3DMatch, 91_238_848, 57_523_200),
         // The SEM and 64 skeleton tokens: the head fits beside the kept features only 1.4 MB
         // above the KITTI plan.
         (Preset::SpealKitti, 111_951_936, 64_230_656),
         (Preset::GeoTransformerKittiSmall, 30_896_192, 19_837_952),
-        (Preset::GeoTransformer3DMatchSmall, 25_166_400, 16_822_784),
-        (Preset::SpealKittiSmall, 31_779_904, 19_837_952),
+        (Preset::GeoTransformer3DMatchSmall, 24_611_968, 16_822_784),
+        (Preset::SpealKittiSmall, 32_037_888, 19_837_952),
     ];
     for &(p, halving, lidar) in pinned {
         let got = (

@@ -561,8 +561,8 @@ fn self_rows_generic(
             };
             emb.scores(geo, i, b.g, s, &mut rs)?;
             let tables = &mut b.skel_tables[row * n_a * heads..(row + 1) * n_a * heads];
-            if let Some(sp) = &r.separable {
-                add_angle_scores(&sp.table, tables, &sc, emb.row_scalars(l), heads, scores);
+            if r.separable.is_some() {
+                add_angle_scores(tables, &sc, &emb.row_cells(l), heads, scores);
             }
             // The key-major embedding terms join the head-major key scores, scaled; softmax
             // over the keys of each head, in place: the row's probabilities.
@@ -577,8 +577,8 @@ fn self_rows_generic(
                 softmax_fast(p);
             }
             let probs = &*probs;
-            if let Some(sp) = &r.separable {
-                angle_histogram(&sp.table, &sc, emb.row_scalars(l), probs, l, heads, tables);
+            if r.separable.is_some() {
+                angle_histogram(&sc, &emb.row_cells(l), probs, heads, tables);
             } else if let (Some(ep), Some(s)) = (b.e_prime.as_deref_mut(), b.s.as_deref()) {
                 weighted_rows(probs, s, r.dims, l, &mut ep[i * d..(i + 1) * d]);
             }

@@ -22,6 +22,13 @@
 //!   products when `m ≤ d / 2`: the GSE distance term becomes per-query scalar tables
 //!   (`up_h·T_d[t]`), and the skeleton terms' products with `PE(ρ_j)` and `T^s_a` shrink from
 //!   `d` to `m` inner terms. Ranges that need more nodes keep the full products.
+//! * **Lookups** ([`crate::transformer::tables`]). The GSE angle table is stored by cells,
+//!   `T[k]` beside `S[k] = T[k+1] − T[k]` (`SlopeTable`), so an interpolated row costs one
+//!   multiply-add per channel and equals the plain table's bit for bit. The row-scalar pass
+//!   also writes every lookup's grid cell and fraction (`Cells`) sixteen keys at a time, with
+//!   the keys' coordinates read from per-axis lanes ([`TokenGeometry::lanes`]); the fused GSE
+//!   kernel then scores two keys per pass over the channels. None of this changes a result:
+//!   the same operations run in the same order.
 //!
 //! Measured error of the tabulated mode: ≤ 2.8e-5 on the structure embedding of the golden cases;
 //! over every transformer output 1.13e-6 from the official outputs (the exact mode: 1.07e-6),
@@ -42,7 +49,8 @@ use crate::transformer::geometry::{
 };
 use crate::transformer::params::TransformerWeights;
 use crate::transformer::tables::{
-    RowScores, Table, Tables, add_skeleton_angle_rows, build_table, fill_rows,
+    Cells, RowScores, SlopeTable, Table, TableSpec, Tables, add_skeleton_angle_rows, build_table,
+    fill_rows,
 };
 
 /// Entries of the GSE distance table.
@@ -83,6 +91,10 @@ pub struct TokenGeometry<'w> {
     /// The same rows in rank-`m` form ([`crate::transformer::basis`]): `ℓ(ρ_j / σ^s_d)` per
     /// token and `PE` at the nodes, when `m ≤ d / 2` nodes span the cloud's `ρ` range.
     pub rho_basis: Option<LowRank<'w>>,
+    /// The keys' inputs of the tabulated row scalars as contiguous lanes: the token
+    /// coordinates by axis (`3 × L`), then with a skeleton the skeleton directions
+    /// `s_{K_j[x]} − y_j` by neighbour and axis (`k_s × 3 × L`).
+    pub lanes: &'w [f32],
 }
 
 /// Buffers of [`TokenGeometry::build`].
@@ -98,6 +110,8 @@ pub struct GeometryBuffers<'w> {
     pub rho: &'w mut [f32],
     /// `L × d` (skeleton models).
     pub rho_pe: &'w mut [f32],
+    /// `(3 + 3·k_s) × L` ([`TokenGeometry::lanes`]).
+    pub lanes: &'w mut [f32],
 }
 
 impl<'w> TokenGeometry<'w> {
@@ -147,6 +161,22 @@ impl<'w> TokenGeometry<'w> {
         for (row, &r) in rho_pe.chunks_exact_mut(d.max(1)).zip(rho.iter()) {
             positional_encoding(r / sigma, div_term, row);
         }
+        let lanes = b.lanes.get_mut(..(3 + 3 * ks) * l).ok_or(Error::Internal)?;
+        let (axes, dirs) = lanes.split_at_mut(3 * l);
+        for (a, axis) in axes.chunks_exact_mut(l.max(1)).enumerate() {
+            for (v, p) in axis.iter_mut().zip(tokens) {
+                *v = p[a];
+            }
+        }
+        let skeleton = &tokens[superpoints..];
+        for (x, dir) in dirs.chunks_exact_mut(3 * l.max(1)).enumerate() {
+            for (j, y) in tokens.iter().enumerate() {
+                let e = sub(&skeleton[skel[j * ks + x] as usize], y);
+                for (a, &v) in e.iter().enumerate() {
+                    dir[a * l + j] = v;
+                }
+            }
+        }
         Ok(TokenGeometry {
             tokens,
             superpoints,
@@ -156,6 +186,7 @@ impl<'w> TokenGeometry<'w> {
             rho,
             rho_pe,
             rho_basis: None,
+            lanes,
         })
     }
 
@@ -329,67 +360,138 @@ fn row_scalars_lanes(
     sc: &Scales,
     i: usize,
     out: &mut [f32],
+    mut cells: Option<CellsOut<'_, '_>>,
 ) -> Result<()> {
     let l = geo.len();
     let st = sc.stride();
     let out = out.get_mut(..l * st).ok_or(Error::Internal)?;
+    let columns = 1 + sc.k + sc.ks;
+    if let Some(c) = &mut cells {
+        let n = columns * l;
+        if c.k.len() < n || c.f.len() < n || (sc.ks > 0 && c.tables.skel.is_none()) {
+            return Err(Error::Internal);
+        }
+    }
+    let mut cell = |j0: usize, n: usize, col: usize, v: &[f32; LANES], table: Lookup| {
+        if let Some(c) = &mut cells {
+            write_cells(c, l, j0, n, col, v, table);
+        }
+    };
     let yi = *geo.tokens.get(i).ok_or(Error::Internal)?;
     let sqi = geo.sq[i];
     let knn = &geo.angle_knn[i * sc.k..(i + 1) * sc.k];
-    let skeleton = &geo.tokens[geo.superpoints..];
     let store = |out: &mut [f32], j0: usize, n: usize, col: usize, v: &[f32; LANES]| {
         store_column(out, st, j0, n, col, v)
     };
+    let (axes, dirs) = geo.lanes.split_at(3 * l);
+    let load = |lanes: &[f32], r: usize, j0: usize, n: usize| load_lanes(lanes, r * l + j0, n);
     let mut j0 = 0;
     while j0 < l {
         let n = LANES.min(l - j0);
-        let mut p = [[0.0f32; LANES]; 3];
-        let mut sqj = [0.0f32; LANES];
-        for t in 0..n {
-            let y = &geo.tokens[j0 + t];
-            for (c, pc) in p.iter_mut().enumerate() {
-                pc[t] = y[c];
-            }
-            sqj[t] = geo.sq[j0 + t];
-        }
+        let p = [
+            load(axes, 0, j0, n),
+            load(axes, 1, j0, n),
+            load(axes, 2, j0, n),
+        ];
+        let sqj = load(geo.sq, 0, j0, n);
         let at = |t: usize| [p[0][t], p[1][t], p[2][t]];
         let mut v = [0.0f32; LANES];
         for (t, v) in v.iter_mut().enumerate() {
             *v = expanded_distance(&yi, &at(t), sqi, sqj[t]) / sc.sigma_d;
         }
         store(out, j0, n, 0, &v);
+        cell(j0, n, 0, &v, Lookup::Distance);
         for (m, &nb) in knn.iter().enumerate() {
             let r = sub(&geo.tokens[nb as usize], &yi);
             for (t, v) in v.iter_mut().enumerate() {
                 *v = angle_fast(&r, &sub(&at(t), &yi)) * sc.factor_a;
             }
             store(out, j0, n, 1 + m, &v);
+            cell(j0, n, 1 + m, &v, Lookup::Angle);
         }
         if sc.ks > 0 {
             let base = 1 + sc.k;
-            for (t, v) in v.iter_mut().enumerate().take(n) {
-                *v = (geo.rho[i] - geo.rho[j0 + t]) / sc.sigma_sd;
+            let rho = load(geo.rho, 0, j0, n);
+            for (t, v) in v.iter_mut().enumerate() {
+                *v = (geo.rho[i] - rho[t]) / sc.sigma_sd;
             }
             store(out, j0, n, base, &v);
             for x in 0..sc.ks {
-                let mut s = [[0.0f32; LANES]; 3];
-                for t in 0..n {
-                    let q = &skeleton[geo.skel_knn[(j0 + t) * sc.ks + x] as usize];
-                    for (c, sc) in s.iter_mut().enumerate() {
-                        sc[t] = q[c];
-                    }
-                }
+                let e = [
+                    load(dirs, 3 * x, j0, n),
+                    load(dirs, 3 * x + 1, j0, n),
+                    load(dirs, 3 * x + 2, j0, n),
+                ];
                 for (t, v) in v.iter_mut().enumerate() {
                     let y = at(t);
-                    let e = sub(&[s[0][t], s[1][t], s[2][t]], &y);
-                    *v = angle_fast(&e, &sub(&yi, &y)) * sc.factor_sa;
+                    *v = angle_fast(&[e[0][t], e[1][t], e[2][t]], &sub(&yi, &y)) * sc.factor_sa;
                 }
                 store(out, j0, n, base + 1 + x, &v);
+                cell(j0, n, 1 + sc.k + x, &v, Lookup::SkeletonAngle);
             }
         }
         j0 += n;
     }
     Ok(())
+}
+
+/// `src[at..at + n]` in lanes, zero-padded (`n ≤ LANES`).
+#[inline(always)]
+fn load_lanes(src: &[f32], at: usize, n: usize) -> [f32; LANES] {
+    let mut v = [0.0f32; LANES];
+    if n == LANES {
+        v.copy_from_slice(&src[at..at + LANES]);
+    } else {
+        v[..n].copy_from_slice(&src[at..at + n]);
+    }
+    v
+}
+
+/// The cells of column `col` (a lookup of `table`) for keys `j0..j0 + n` (`n ≤ LANES`).
+#[inline(always)]
+fn write_cells(
+    c: &mut CellsOut<'_, '_>,
+    l: usize,
+    j0: usize,
+    n: usize,
+    col: usize,
+    v: &[f32; LANES],
+    table: Lookup,
+) {
+    let (mut k, mut f) = ([0u32; LANES], [0.0f32; LANES]);
+    match table {
+        Lookup::Distance => c.tables.dist.cells(v, &mut k, &mut f),
+        Lookup::Angle => c.tables.angle.cells(v, &mut k, &mut f),
+        Lookup::SkeletonAngle => {
+            if let Some(t) = &c.tables.skel {
+                t.cells(v, &mut k, &mut f)
+            }
+        }
+    }
+    let at = col * l + j0;
+    if n == LANES {
+        c.k[at..at + LANES].copy_from_slice(&k);
+        c.f[at..at + LANES].copy_from_slice(&f);
+    } else {
+        c.k[at..at + n].copy_from_slice(&k[..n]);
+        c.f[at..at + n].copy_from_slice(&f[..n]);
+    }
+}
+
+/// Which table a column of row scalars is looked up in.
+#[derive(Clone, Copy)]
+enum Lookup {
+    Distance,
+    Angle,
+    SkeletonAngle,
+}
+
+/// Where [`row_scalars_lanes`] writes the row's [`Cells`]: the tables and the cell and
+/// fraction columns (`(1 + k + k_s) × L` each).
+struct CellsOut<'t, 'c> {
+    tables: &'t Tables<'t>,
+    k: &'c mut [u32],
+    f: &'c mut [f32],
 }
 
 /// `out[(j0 + t)·st + col] = v[t]` for `t < n`: one column of a block of keys' scalars.
@@ -409,6 +511,7 @@ fn row_scalars_for(
     sc: &Scales,
     i: usize,
     out: &mut [f32],
+    cells: Option<CellsOut<'_, '_>>,
 ) -> Result<()> {
     match mode {
         EmbeddingMode::Exact => row_scalars(geo, sc, i, out),
@@ -418,15 +521,15 @@ fn row_scalars_for(
                 if std::arch::is_x86_feature_detected!("avx512f") {
                     // SAFETY: AVX-512F is present (checked just above).
                     #[allow(unsafe_code)]
-                    return unsafe { wide::row_scalars_avx512(geo, sc, i, out) };
+                    return unsafe { wide::row_scalars_avx512(geo, sc, i, out, cells) };
                 }
                 if std::arch::is_x86_feature_detected!("avx2") {
                     // SAFETY: AVX2 is present (checked just above).
                     #[allow(unsafe_code)]
-                    return unsafe { wide::row_scalars_avx2(geo, sc, i, out) };
+                    return unsafe { wide::row_scalars_avx2(geo, sc, i, out, cells) };
                 }
             }
-            row_scalars_lanes(geo, sc, i, out)
+            row_scalars_lanes(geo, sc, i, out, cells)
         }
     }
 }
@@ -434,7 +537,7 @@ fn row_scalars_for(
 /// Wide-vector builds of [`row_scalars`] for std x86-64 hosts (selected at run time).
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod wide {
-    use super::{Result, Scales, TokenGeometry, row_scalars_lanes};
+    use super::{CellsOut, Result, Scales, TokenGeometry, row_scalars_lanes};
 
     #[target_feature(enable = "avx512f")]
     pub(super) fn row_scalars_avx512(
@@ -442,8 +545,9 @@ mod wide {
         sc: &Scales,
         i: usize,
         out: &mut [f32],
+        cells: Option<CellsOut<'_, '_>>,
     ) -> Result<()> {
-        row_scalars_lanes(geo, sc, i, out)
+        row_scalars_lanes(geo, sc, i, out, cells)
     }
 
     #[target_feature(enable = "avx2")]
@@ -452,8 +556,9 @@ mod wide {
         sc: &Scales,
         i: usize,
         out: &mut [f32],
+        cells: Option<CellsOut<'_, '_>>,
     ) -> Result<()> {
-        row_scalars_lanes(geo, sc, i, out)
+        row_scalars_lanes(geo, sc, i, out, cells)
     }
 }
 
@@ -481,6 +586,8 @@ pub struct Embedder<'a, 'w> {
     skel_basis: Option<LowRank<'w>>,
     dist_basis: Option<LowRank<'w>>,
     scalars: &'w mut [f32],
+    cells: &'w mut [u32],
+    fractions: &'w mut [f32],
     exact: ExactBuffers<'w>,
     widen: &'w mut [f32],
 }
@@ -494,6 +601,10 @@ pub struct EmbedderBuffers<'w> {
     pub tables: &'w mut [f32],
     /// Row scalars, `L × stride`.
     pub scalars: &'w mut [f32],
+    /// Grid cells of the row's lookups, `(1 + k + k_s) × L` ([`Embedder::row_cells`]).
+    pub cells: &'w mut [u32],
+    /// Their fractions, `(1 + k + k_s) × L`.
+    pub fractions: &'w mut [f32],
     /// Exact-mode scratch (also the chunk buffer of table building).
     pub exact: ExactBuffers<'w>,
     /// f16 widening block.
@@ -504,11 +615,11 @@ pub struct EmbedderBuffers<'w> {
 /// skeleton).
 pub const fn table_elems(config: &ModelConfig) -> usize {
     let d = config.transformer.hidden_dim as usize;
-    let per = DISTANCE_TABLE_ENTRIES + ANGLE_TABLE_ENTRIES;
+    let per = DISTANCE_TABLE_ENTRIES * d + SlopeTable::elems(ANGLE_TABLE_ENTRIES, d);
     if config.skeleton.num_skeleton > 0 {
-        (per + ANGLE_TABLE_ENTRIES) * d
+        per + ANGLE_TABLE_ENTRIES * d
     } else {
-        per * d
+        per
     }
 }
 
@@ -589,6 +700,8 @@ impl<'a, 'w> Embedder<'a, 'w> {
         let EmbedderBuffers {
             tables: tstore,
             scalars,
+            cells,
+            fractions,
             exact,
             widen,
             ..
@@ -600,47 +713,38 @@ impl<'a, 'w> Embedder<'a, 'w> {
                     .split_at_mut_checked(DISTANCE_TABLE_ENTRIES * d)
                     .ok_or(Error::Internal)?;
                 let (angle_store, rest) = rest
-                    .split_at_mut_checked(ANGLE_TABLE_ENTRIES * d)
+                    .split_at_mut_checked(SlopeTable::elems(ANGLE_TABLE_ENTRIES, d))
                     .ok_or(Error::Internal)?;
                 let diam = geos[0].diameter().max(geos[1].diameter());
                 let rho_max = diam / sc.sigma_d * (1.0 + 1e-4) + 1e-6;
                 let pi = core::f32::consts::PI;
                 let e = &weights.embedding;
-                let dist = build_table(
-                    0.0,
-                    rho_max,
-                    DISTANCE_TABLE_ENTRIES,
-                    div,
-                    &e.proj_d,
-                    exact.pe,
-                    widen,
-                    dist_store,
-                )?;
-                let angle = build_table(
-                    0.0,
+                let spec = |x1: f32, n: usize, proj| TableSpec {
+                    x0: 0.0,
+                    x1,
+                    n,
+                    div_term: div,
+                    proj,
+                };
+                let dist_spec = spec(rho_max, DISTANCE_TABLE_ENTRIES, &e.proj_d);
+                let dist = build_table(&dist_spec, exact.pe, widen, dist_store)?;
+                let angle_spec = spec(
                     pi * sc.factor_a * (1.0 + 1e-6),
                     ANGLE_TABLE_ENTRIES,
-                    div,
                     &e.proj_a,
-                    exact.pe,
-                    widen,
-                    angle_store,
-                )?;
+                );
+                let angle = SlopeTable::build(&angle_spec, exact.pe, widen, angle_store)?;
                 let skel = match &weights.skeleton_embedding {
                     Some(s) => {
                         let sa = rest
                             .get_mut(..ANGLE_TABLE_ENTRIES * d)
                             .ok_or(Error::Internal)?;
-                        Some(build_table(
-                            0.0,
+                        let skel_spec = spec(
                             pi * sc.factor_sa * (1.0 + 1e-6),
                             ANGLE_TABLE_ENTRIES,
-                            div,
                             &s.proj_a,
-                            exact.pe,
-                            widen,
-                            sa,
-                        )?)
+                        );
+                        Some(build_table(&skel_spec, exact.pe, widen, sa)?)
                     }
                     None => None,
                 };
@@ -657,6 +761,8 @@ impl<'a, 'w> Embedder<'a, 'w> {
             skel_basis: None,
             dist_basis: None,
             scalars,
+            cells,
+            fractions,
             exact,
             widen,
         })
@@ -675,12 +781,12 @@ impl<'a, 'w> Embedder<'a, 'w> {
         let d = self.d;
         let st = self.sc.stride();
         let sc = self.sc;
-        row_scalars_for(self.mode, geo, &sc, i, self.scalars)?;
+        row_scalars_for(self.mode, geo, &sc, i, self.scalars, None)?;
         let g = g.get_mut(..l * d).ok_or(Error::Internal)?;
         match (self.mode, &self.tables) {
             (EmbeddingMode::Tabulated, Some(t)) => {
                 let t = *t;
-                fill_rows(&t, &sc, &self.scalars[..l * st], d, g, None);
+                fill_rows(&t, &sc, &self.scalars[..l * st], None, d, g, None);
                 match (s, t.skel) {
                     (Some(s), Some(ta)) => {
                         let s = s.get_mut(..l * d).ok_or(Error::Internal)?;
@@ -726,10 +832,24 @@ impl<'a, 'w> Embedder<'a, 'w> {
                 return Err(Error::Internal);
             }
             let st = self.sc.stride();
-            row_scalars_for(self.mode, geo, &self.sc, i, self.scalars)?;
+            let out = CellsOut {
+                tables: t,
+                k: &mut *self.cells,
+                f: &mut *self.fractions,
+            };
+            row_scalars_for(self.mode, geo, &self.sc, i, self.scalars, Some(out))?;
             let g = g.get_mut(..l * d).ok_or(Error::Internal)?;
             let sc = self.sc;
-            fill_rows(t, &sc, &self.scalars[..l * st], d, g, Some(rs));
+            let cells = Cells::new(self.cells, self.fractions, l);
+            fill_rows(
+                t,
+                &sc,
+                &self.scalars[..l * st],
+                Some(&cells),
+                d,
+                g,
+                Some(rs),
+            );
             return Ok(());
         }
         let mut s = s;
@@ -828,11 +948,10 @@ impl<'a, 'w> Embedder<'a, 'w> {
         self.sc
     }
 
-    /// The scalars of the query row last handed to [`Embedder::rows`] or
-    /// [`Embedder::scores`], `l × stride`.
-    pub(crate) fn row_scalars(&self, l: usize) -> &[f32] {
-        let n = (l * self.sc.stride()).min(self.scalars.len());
-        &self.scalars[..n]
+    /// The grid cells of the query row last handed to [`Embedder::scores`] in the tabulated
+    /// mode (`l` keys).
+    pub(crate) fn row_cells(&self, l: usize) -> Cells<'_> {
+        Cells::new(self.cells, self.fractions, l)
     }
 
     /// `s ← proj^s_d(PE(Δρ_ij))` for every key, computed exactly.

@@ -165,11 +165,17 @@ pub fn forward<'w>(
     let rho_pe = take_f32(carver)?;
     let rho_basis = take_f32(carver)?;
     let rho_nodes = take_f32(carver)?;
+    let lanes = take_f32(carver)?;
     let sel_idx: &'w mut [u32] = bytemuck::cast_slice_mut(take_f32(carver)?);
     let sel_keys = take_f32(carver)?;
     let div_term: &'w [f32] = widen_div_term(weights, d, take_f32(carver)?)?;
     let tables = take_f32(carver)?;
     let scalars = take_f32(carver)?;
+    let (cells, fractions) = {
+        let c = take_f32(carver)?;
+        let (k, f) = c.split_at_mut(c.len() / 2);
+        (bytemuck::cast_slice_mut::<f32, u32>(k), f)
+    };
     let exact = ExactBuffers {
         pe: take_f32(carver)?,
         proj: take_f32(carver)?,
@@ -239,6 +245,7 @@ pub fn forward<'w>(
     let (pe_r, pe_s) = rho_pe.split_at_mut(rho_pe.len() / 2);
     let (rb_r, rb_s) = rho_basis.split_at_mut(rho_basis.len() / 2);
     let (rn_r, rn_s) = rho_nodes.split_at_mut(rho_nodes.len() / 2);
+    let (ln_r, ln_s) = lanes.split_at_mut(lanes.len() / 2);
     let mut geo_ref = TokenGeometry::build(
         config,
         tok_views[0],
@@ -250,6 +257,7 @@ pub fn forward<'w>(
             skel_knn: sk_r,
             rho: rho_r,
             rho_pe: pe_r,
+            lanes: ln_r,
         },
         (&mut *sel_idx, &mut *sel_keys),
     )?;
@@ -264,6 +272,7 @@ pub fn forward<'w>(
             skel_knn: sk_s,
             rho: rho_s,
             rho_pe: pe_s,
+            lanes: ln_s,
         },
         (sel_idx, sel_keys),
     )?;
@@ -279,6 +288,8 @@ pub fn forward<'w>(
             div_term,
             tables,
             scalars,
+            cells,
+            fractions,
             exact,
             widen: widen_emb,
         },

@@ -37,7 +37,7 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
     let k = t.angle_k as usize;
     let skel = c.skeleton.num_skeleton > 0;
     let ks = if skel { c.skeleton.k_s as usize } else { 0 };
-    let list: [(&'static str, usize); 39] = [
+    let list: [(&'static str, usize); 41] = [
         ("transformer.tokens", 2 * l * 3 * F32),
         ("transformer.x", 2 * l * d * F32),
         ("transformer.pos_enc", on(skel, 2 * l * d * F32)),
@@ -88,11 +88,13 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
             "transformer.geometry.rho_nodes",
             on(skel, 2 * BASIS_MAX * d * F32),
         ),
+        ("transformer.geometry.lanes", 2 * (3 + 3 * ks) * l * F32),
         ("transformer.select.indices", max(k + 1, ks) * 4),
         ("transformer.select.keys", max(k + 1, ks) * F32),
         ("transformer.div_term", d / 2 * F32),
         ("transformer.tables", table_elems(c) * F32),
         ("transformer.row_scalars", l * scalar_stride(c) * F32),
+        ("transformer.row_cells", 2 * (1 + k + ks) * l * 4),
         ("transformer.exact.pe", max(l, TABLE_CHUNK) * d * F32),
         ("transformer.exact.proj", l * d * F32),
         ("transformer.exact.acc", l * d * F32),

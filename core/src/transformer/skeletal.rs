@@ -21,7 +21,7 @@
 //! instead of `(1 + k_s)` interpolated rows of `d` channels.
 
 use crate::transformer::embedding::Scales;
-use crate::transformer::tables::Table;
+use crate::transformer::tables::Cells;
 
 /// `z ← M(a)·z` for every frequency pair, with `pe = PE(a)` (interleaved sin, cos).
 #[inline(always)]
@@ -35,22 +35,22 @@ pub(crate) fn rotate(pe: &[f32], z: &mut [f32]) {
 }
 
 /// `scores[j·H + h] += (1/k_s) Σ_x lerp(f_h, θ^s_jx)` for every key `j`, where `f` holds the
-/// query's scalar tables (`entries × H`, head fastest) and `scalars` the row's scalars.
+/// query's scalar tables (`entries × H`, head fastest) and `cells` the row's grid cells (the
+/// skeleton angles are the columns after the distance and the `k` angles).
 #[inline(always)]
 pub(crate) fn add_angle_scores(
-    table: &Table<'_>,
     f: &[f32],
     sc: &Scales,
-    scalars: &[f32],
+    cells: &Cells<'_>,
     heads: usize,
     scores: &mut [f32],
 ) {
     match heads {
-        1 => angle_scores_heads::<1>(table, f, sc, scalars, scores),
-        2 => angle_scores_heads::<2>(table, f, sc, scalars, scores),
-        4 => angle_scores_heads::<4>(table, f, sc, scalars, scores),
-        8 => angle_scores_heads::<8>(table, f, sc, scalars, scores),
-        h => angle_scores_body(table, f, sc, scalars, h, scores),
+        1 => angle_scores_heads::<1>(f, sc, cells, scores),
+        2 => angle_scores_heads::<2>(f, sc, cells, scores),
+        4 => angle_scores_heads::<4>(f, sc, cells, scores),
+        8 => angle_scores_heads::<8>(f, sc, cells, scores),
+        h => angle_scores_body(f, sc, cells, h, scores),
     }
 }
 
@@ -58,19 +58,17 @@ pub(crate) fn add_angle_scores(
 /// registers before they join the scores.
 #[inline(always)]
 fn angle_scores_heads<const H: usize>(
-    table: &Table<'_>,
     f: &[f32],
     sc: &Scales,
-    scalars: &[f32],
+    cells: &Cells<'_>,
     scores: &mut [f32],
 ) {
-    let st = sc.stride();
-    let base = 2 + sc.k;
+    let base = 1 + sc.k;
     let inv = 1.0 / sc.ks as f32;
-    for (x, out) in scalars.chunks_exact(st).zip(scores.chunks_exact_mut(H)) {
+    for (j, out) in scores.chunks_exact_mut(H).enumerate().take(cells.len()) {
         let mut acc = [0.0f32; H];
-        for &v in &x[base..base + sc.ks] {
-            let (k, fr) = table.cell(v);
+        for x in 0..sc.ks {
+            let (k, fr) = cells.at(base + x, j);
             let c = &f[k * H..(k + 2) * H];
             let (lo, hi) = c.split_at(H);
             for h in 0..H {
@@ -84,20 +82,12 @@ fn angle_scores_heads<const H: usize>(
 }
 
 #[inline(always)]
-fn angle_scores_body(
-    table: &Table<'_>,
-    f: &[f32],
-    sc: &Scales,
-    scalars: &[f32],
-    heads: usize,
-    scores: &mut [f32],
-) {
-    let st = sc.stride();
-    let base = 2 + sc.k;
+fn angle_scores_body(f: &[f32], sc: &Scales, cells: &Cells<'_>, heads: usize, scores: &mut [f32]) {
+    let base = 1 + sc.k;
     let inv = 1.0 / sc.ks as f32;
-    for (x, out) in scalars.chunks_exact(st).zip(scores.chunks_exact_mut(heads)) {
-        for xx in 0..sc.ks {
-            let (k, fr) = table.cell(x[base + xx]);
+    for (j, out) in scores.chunks_exact_mut(heads).enumerate().take(cells.len()) {
+        for x in 0..sc.ks {
+            let (k, fr) = cells.at(base + x, j);
             let (lo, hi) = f[k * heads..(k + 2) * heads].split_at(heads);
             for ((o, &lo), &hi) in out.iter_mut().zip(lo).zip(hi) {
                 *o += inv * (lo + fr * (hi - lo));
@@ -107,47 +97,37 @@ fn angle_scores_body(
 }
 
 /// `hist[t·H + h] = Σ_j (a_hj / k_s) Σ_x w_t(θ^s_jx)`, `w_t` the linear interpolation weight
-/// of grid entry `t`; `probs` is head-major (`H × l`).
+/// of grid entry `t`; `probs` is head-major (`H × l`, `l` the keys of `cells`).
 #[inline(always)]
 pub(crate) fn angle_histogram(
-    table: &Table<'_>,
     sc: &Scales,
-    scalars: &[f32],
+    cells: &Cells<'_>,
     probs: &[f32],
-    l: usize,
     heads: usize,
     hist: &mut [f32],
 ) {
     match heads {
-        1 => histogram_body(table, sc, scalars, probs, l, 1, hist),
-        2 => histogram_body(table, sc, scalars, probs, l, 2, hist),
-        4 => histogram_body(table, sc, scalars, probs, l, 4, hist),
-        8 => histogram_body(table, sc, scalars, probs, l, 8, hist),
-        h => histogram_body(table, sc, scalars, probs, l, h, hist),
+        1 => histogram_body(sc, cells, probs, 1, hist),
+        2 => histogram_body(sc, cells, probs, 2, hist),
+        4 => histogram_body(sc, cells, probs, 4, hist),
+        8 => histogram_body(sc, cells, probs, 8, hist),
+        h => histogram_body(sc, cells, probs, h, hist),
     }
 }
 
 #[inline(always)]
-fn histogram_body(
-    table: &Table<'_>,
-    sc: &Scales,
-    scalars: &[f32],
-    probs: &[f32],
-    l: usize,
-    heads: usize,
-    hist: &mut [f32],
-) {
-    let st = sc.stride();
-    let base = 2 + sc.k;
+fn histogram_body(sc: &Scales, cells: &Cells<'_>, probs: &[f32], heads: usize, hist: &mut [f32]) {
+    let base = 1 + sc.k;
+    let l = cells.len();
     let inv = 1.0 / sc.ks as f32;
     hist.fill(0.0);
     let mut p = [0.0f32; 8];
-    for (j, x) in scalars.chunks_exact(st).enumerate().take(l) {
+    for j in 0..l {
         for (h, p) in p.iter_mut().enumerate().take(heads.min(8)) {
             *p = probs[h * l + j] * inv;
         }
-        for xx in 0..sc.ks {
-            let (k, fr) = table.cell(x[base + xx]);
+        for x in 0..sc.ks {
+            let (k, fr) = cells.at(base + x, j);
             let (lo, hi) = hist[k * heads..(k + 2) * heads].split_at_mut(heads);
             for (h, (lo, hi)) in lo.iter_mut().zip(hi.iter_mut()).enumerate() {
                 let p = if h < 8 { p[h] } else { probs[h * l + j] * inv };
