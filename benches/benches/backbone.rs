@@ -12,7 +12,7 @@ use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Model, ModelConfig, backbone, pyramid};
 use speal_exporter::blob::{AlignedBytes, blob_from_fn};
 use speal_exporter::import::{StateDict, TensorData};
-use speal_exporter::reference::{self, burn::tensor::Tensor};
+use speal_trainer::reference::{self, burn::tensor::Tensor};
 
 const BACKBONE_BUDGET_S: f64 = 1.5;
 

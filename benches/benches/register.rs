@@ -6,7 +6,7 @@
 //! capacity of 2 × 20k input points, levels shrinking by 5/2 (`Capacity::geometric_ratio(20_000,
 //! 5, 2)`, the subsampling of LiDAR scans: 2.27–2.64× per level on this pair; weights read in
 //! place, not counted). The summary prints both and the workspace this input needs, then runs the burn
-//! reference (`speal_exporter::reference::Reference::register`, the same weights) once per setup
+//! reference (`speal_trainer::reference::Reference::register`, the same weights) once per setup
 //! on the same pair and prints its time and the ratio core / reference. The reference is slow
 //! (minutes for the full layouts); `SPEAL_BENCH_NO_REFERENCE` skips it, and
 //! `SPEAL_BENCH_REFERENCE=geotransformer_kitti` runs it for that setup only.
@@ -20,7 +20,7 @@ use speal_core::workspace::{Capacity, workspace_bytes};
 use speal_core::{Model, ModelConfig, Options, register};
 use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::{StateDict, TensorData};
-use speal_exporter::reference::{Reference, plain_device};
+use speal_trainer::reference::{Reference, plain_device};
 
 const BUDGET_S: f64 = 2.0;
 const BUDGET_BYTES: usize = 64 << 20;

@@ -16,7 +16,7 @@ use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Model, ModelConfig, pyramid, skeleton};
 use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::{StateDict, TensorData as StateTensor};
-use speal_exporter::reference::{
+use speal_trainer::reference::{
     self,
     burn::tensor::{Tensor, TensorData},
 };

@@ -1,8 +1,11 @@
-//! The std side of speal-rs: blob writer, point cloud I/O and the `speal` command-line tool.
+//! The std side of speal-rs without burn: blob writer, checkpoint import, point cloud I/O and
+//! the library behind the `speal` command-line tool (crate `speal-cli`).
 
 pub mod blob;
 pub mod cloud;
+pub mod dataset;
+pub mod eval;
 pub mod export;
+pub mod geometry;
 pub mod import;
 pub mod info;
-pub mod reference;

@@ -10,8 +10,8 @@ use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Model, ModelConfig, backbone, pyramid};
 use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::{StateDict, TensorData};
-use speal_exporter::reference::burn::tensor::Tensor;
-use speal_exporter::reference::{Backbone, PyramidTensors, plain_device};
+use speal_trainer::reference::burn::tensor::Tensor;
+use speal_trainer::reference::{Backbone, PyramidTensors, plain_device};
 
 fn config(stages: usize, init: u16, groups: u16, limits: &[u16]) -> ModelConfig {
     let mut c = ModelConfig::geotransformer_3dmatch();

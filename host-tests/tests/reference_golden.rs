@@ -2,10 +2,10 @@
 //! (facts §3; `backbone.npz` and `backbone_blocks.npz`).
 
 use speal_exporter::import::read_safetensors;
-use speal_exporter::reference::burn::tensor::Tensor;
-use speal_exporter::reference::{Backbone, PyramidTensors, plain_device};
 use speal_host_tests::golden::{Array, Golden, GoldenPyramid};
 use speal_host_tests::golden_config;
+use speal_trainer::reference::burn::tensor::Tensor;
+use speal_trainer::reference::{Backbone, PyramidTensors, plain_device};
 
 /// Element-wise tolerance: |a − b| ≤ TOL · max(1, |b|).
 const TOL: f32 = 1e-4;

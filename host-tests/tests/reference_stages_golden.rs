@@ -17,13 +17,13 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use speal_core::transformer::geometry::{expanded_sq_distance, sq_norms};
 use speal_exporter::import::read_safetensors;
-use speal_exporter::reference::burn::tensor::{Tensor, TensorData};
-use speal_exporter::reference::matching::{partition, superpoint_matching};
-use speal_exporter::reference::registration::{self, FineCloud, Transform};
-use speal_exporter::reference::{Reference, plain_device};
 use speal_host_tests::golden::{self, Golden, flat, points, split_level};
 use speal_host_tests::golden_config;
 use speal_host_tests::kabsch::{determined, rms};
+use speal_trainer::reference::burn::tensor::{Tensor, TensorData};
+use speal_trainer::reference::matching::{partition, superpoint_matching};
+use speal_trainer::reference::registration::{self, FineCloud, Transform};
+use speal_trainer::reference::{Reference, plain_device};
 
 const TOL: f32 = 1e-4;
 
@@ -36,7 +36,7 @@ const CASES: [&str; 2] = ["geotransformer_kitti_small", "geotransformer_3dmatch_
 fn tensor2(
     v: &[f32],
     rows: usize,
-    device: &speal_exporter::reference::burn::tensor::Device,
+    device: &speal_trainer::reference::burn::tensor::Device,
 ) -> Tensor<2> {
     let c = v.len() / rows.max(1);
     Tensor::from_data(TensorData::new(v.to_vec(), [rows, c]), device)

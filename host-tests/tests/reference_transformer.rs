@@ -8,13 +8,13 @@ use speal_core::config::Reduction;
 use speal_core::model::schema::for_each_tensor;
 use speal_exporter::blob::SplitMix64;
 use speal_exporter::import::read_safetensors;
-use speal_exporter::reference::burn::module::{Module, ModuleVisitor, Param};
-use speal_exporter::reference::burn::tensor::{Device, Tensor, TensorData as Data};
-use speal_exporter::reference::{
-    CoarseHead, CoarseOutput, ReferenceError, autodiff_device, plain_device,
-};
 use speal_host_tests::golden::{Array, Golden};
 use speal_host_tests::{golden_config, random_state};
+use speal_trainer::reference::burn::module::{Module, ModuleVisitor, Param};
+use speal_trainer::reference::burn::tensor::{Device, Tensor, TensorData as Data};
+use speal_trainer::reference::{
+    CoarseHead, CoarseOutput, ReferenceError, autodiff_device, plain_device,
+};
 
 /// Element-wise tolerance: |a − b| ≤ TOL · max(1, |b|).
 const TOL: f32 = 1e-4;
@@ -324,7 +324,7 @@ fn mean_reduction_and_no_skeleton_run() {
 
 /// Collects every float parameter's gradient status by module path.
 struct GradCheck<'a> {
-    grads: &'a speal_exporter::reference::burn::tensor::Gradients,
+    grads: &'a speal_trainer::reference::burn::tensor::Gradients,
     path: Vec<String>,
     seen: Vec<(String, Result<(), String>)>,
 }

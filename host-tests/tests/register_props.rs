@@ -55,14 +55,14 @@ use speal_core::workspace::{Capacity, Carver, workspace_bytes};
 use speal_core::{Error, Model, ModelConfig, Options, Preset, register};
 use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::StateDict;
-use speal_exporter::reference::burn::tensor::{Tensor, TensorData};
-use speal_exporter::reference::matching as ref_matching;
-use speal_exporter::reference::registration::{self as ref_registration, FineCloud};
-use speal_exporter::reference::{
-    BackboneCloud, CloudCoarse, CoarseOutput, Reference, RegisterOutput, plain_device,
-};
 use speal_host_tests::kabsch::{determined, rotation_sensitivity};
 use speal_host_tests::random_state;
+use speal_trainer::reference::burn::tensor::{Tensor, TensorData};
+use speal_trainer::reference::matching as ref_matching;
+use speal_trainer::reference::registration::{self as ref_registration, FineCloud};
+use speal_trainer::reference::{
+    BackboneCloud, CloudCoarse, CoarseOutput, Reference, RegisterOutput, plain_device,
+};
 
 /// Element-wise tolerance |a − b| ≤ TOL·max(1, |b|).
 const TOL: f32 = 1e-4;
@@ -843,7 +843,7 @@ fn check(
                     (&inputs[1].0, inputs[1].1.clone(), inputs[1].2),
                 ])
                 .unwrap();
-            let coarse_of = |c: usize, t: speal_exporter::reference::CloudTokens| CloudCoarse {
+            let coarse_of = |c: usize, t: speal_trainer::reference::CloudTokens| CloudCoarse {
                 skeleton: own_sides[c].skeleton.clone(),
                 tokens: inputs[c].0.clone(),
                 in_proj: t.in_proj,
@@ -1456,7 +1456,7 @@ proptest! {
 /// fewer fine points than K, a missing α.
 #[test]
 fn reference_refuses_bad_input_with_typed_errors() {
-    use speal_exporter::reference::ReferenceError;
+    use speal_trainer::reference::ReferenceError;
     let mut config = Preset::SpealKittiSmall.config();
     config.matching.num_points_in_patch = 32;
     config.matching.num_correspondences = 32;

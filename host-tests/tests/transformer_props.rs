@@ -20,9 +20,9 @@ use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Error, Model, ModelConfig, skeleton};
 use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::StateDict;
-use speal_exporter::reference::burn::tensor::{Tensor, TensorData as Data};
-use speal_exporter::reference::{CoarseHead, plain_device};
 use speal_host_tests::{arb_config, random_state};
+use speal_trainer::reference::burn::tensor::{Tensor, TensorData as Data};
+use speal_trainer::reference::{CoarseHead, plain_device};
 
 /// Element-wise tolerance |a − b| ≤ TOL·max(1, |b|): the documented bound of both modes.
 const TOL: f32 = 1e-4;

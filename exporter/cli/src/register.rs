@@ -14,6 +14,7 @@ use speal_core::input::Point;
 use speal_core::{Capacity, Error, Model, Options, RegisterOutput, workspace_bytes};
 use speal_exporter::blob::AlignedBytes;
 use speal_exporter::cloud::read_cloud;
+use speal_exporter::geometry;
 
 /// A failure: the message on stderr, exit code 1.
 #[derive(Debug)]
@@ -43,19 +44,8 @@ pub struct Request<'a> {
 
 /// Rotation error (degrees) and translation error (metres) of `t` against `gt`.
 pub fn rre_rte(t: &[[f32; 4]; 4], gt: &[[f64; 4]; 4]) -> (f64, f64) {
-    let mut trace = 0.0f64;
-    for i in 0..3 {
-        for k in 0..3 {
-            trace += gt[k][i] * f64::from(t[k][i]);
-        }
-    }
-    let cos = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0);
-    let rre = cos.acos().to_degrees();
-    let rte = (0..3)
-        .map(|i| (f64::from(t[i][3]) - gt[i][3]).powi(2))
-        .sum::<f64>()
-        .sqrt();
-    (rre, rte)
+    let t = geometry::from_f32(t);
+    (geometry::rre_deg(&t, gt), geometry::rte_m(&t, gt))
 }
 
 /// Reads a 4×4 transform: a `.npy` (float32/float64, shape 4×4) or text with 16 numbers

@@ -23,7 +23,7 @@ const KITTI_LIMITS: &str = "59,59,60,55,57";
 
 fn golden(case: &str, file: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/golden")
+        .join("../../../shared/golden")
         .join(case)
         .join(file)
 }

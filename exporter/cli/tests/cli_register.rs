@@ -14,7 +14,8 @@ use speal_exporter::import::read_safetensors;
 
 /// The 3DMatch golden case in `../shared` beside the workspace.
 fn case_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden/geotransformer_3dmatch_small")
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/golden/geotransformer_3dmatch_small")
 }
 
 fn speal() -> Command {

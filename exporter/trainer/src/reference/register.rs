@@ -14,7 +14,7 @@ use super::registration::{self, FineCloud, Registration, Transform};
 use super::select::read_f32;
 use super::transformer::{CoarseHead, CoarseOutput};
 use super::{ReferenceError, Result};
-use crate::import::StateDict;
+use speal_exporter::import::StateDict;
 
 /// The reference network: backbone, SEM and transformer, and the dustbin score α.
 #[derive(Debug)]

@@ -15,7 +15,7 @@ use super::blocks::{LayerNorm, Linear};
 use super::embedding::{self, EmbeddingProjections, Reduce};
 use super::sem::{Sem, SemOutput};
 use super::{Loader, ReferenceError, Result};
-use crate::import::StateDict;
+use speal_exporter::import::StateDict;
 
 const T: Scope = Scope::Transformer;
 

@@ -9,7 +9,7 @@ use speal_core::model::schema::Scope;
 use super::blocks::{ConvBlock, ResidualBlock, UnaryBlock, nearest_upsample, unary_names};
 use super::pyramid::PyramidTensors;
 use super::{Loader, ReferenceError, Result};
-use crate::import::StateDict;
+use speal_exporter::import::StateDict;
 
 /// The backbone: `encoder1_1` (ConvBlock), the residual blocks per stage and the decoder.
 #[derive(Module, Debug)]

@@ -50,7 +50,7 @@ use burn::module::Param;
 use burn::tensor::{Device, Tensor, TensorData};
 use speal_core::model::schema::{Scope, TensorKey};
 
-use crate::import::StateDict;
+use speal_exporter::import::StateDict;
 
 /// LeakyReLU slope of every backbone activation (facts §3.1, §8 item 11).
 pub const LEAKY_SLOPE: f64 = 0.1;

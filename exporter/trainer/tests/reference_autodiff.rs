@@ -10,7 +10,7 @@ use speal_core::pyramid::{Level, PyramidView, Table};
 use speal_core::{ModelConfig, Preset};
 use speal_exporter::blob::SplitMix64;
 use speal_exporter::import::{StateDict, TensorData};
-use speal_exporter::reference::{
+use speal_trainer::reference::{
     Backbone, PyramidTensors, ReferenceError, autodiff_device, plain_device,
 };
 

@@ -1,0 +1,141 @@
+//! Rigid transforms in f64 on the std side: `[R t; 0 1]` as a row-major 4×4 matrix mapping src
+//! into ref (`p_ref = R p_src + t`, the convention of every transform in the project), and the
+//! registration errors of facts §6.6.
+
+/// A rigid transform `[R t; 0 1]`, row-major, in f64.
+pub type Matrix4 = [[f64; 4]; 4];
+
+/// The identity.
+pub const IDENTITY: Matrix4 = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+];
+
+/// Widens the engine's f32 transform.
+pub fn from_f32(t: &[[f32; 4]; 4]) -> Matrix4 {
+    t.map(|row| row.map(f64::from))
+}
+
+/// `a · b` (apply `b`, then `a`).
+pub fn compose(a: &Matrix4, b: &Matrix4) -> Matrix4 {
+    let mut m = [[0.0; 4]; 4];
+    for (i, row) in m.iter_mut().enumerate() {
+        for (k, v) in row.iter_mut().enumerate() {
+            *v = (0..4).map(|j| a[i][j] * b[j][k]).sum();
+        }
+    }
+    m
+}
+
+/// The inverse of a rigid transform: `[Rᵀ −Rᵀt; 0 1]`.
+pub fn inverse(t: &Matrix4) -> Matrix4 {
+    let mut m = IDENTITY;
+    for i in 0..3 {
+        for k in 0..3 {
+            m[i][k] = t[k][i];
+        }
+        m[i][3] = -(0..3).map(|k| t[k][i] * t[k][3]).sum::<f64>();
+    }
+    m
+}
+
+/// `R p + t`.
+pub fn apply(t: &Matrix4, p: [f64; 3]) -> [f64; 3] {
+    core::array::from_fn(|i| t[i][0] * p[0] + t[i][1] * p[1] + t[i][2] * p[2] + t[i][3])
+}
+
+/// `R p + t` on an f32 point, computed in f64 and rounded once.
+pub fn apply_f32(t: &Matrix4, p: [f32; 3]) -> [f32; 3] {
+    apply(t, p.map(f64::from)).map(|v| v as f32)
+}
+
+/// Whether `t` is a proper rigid transform within `tol`: finite, `RᵀR = I`, `det R = 1`, last
+/// row `0 0 0 1`.
+pub fn is_rigid(t: &Matrix4, tol: f64) -> bool {
+    if t.iter().flatten().any(|v| !v.is_finite()) {
+        return false;
+    }
+    let last = t[3] == [0.0, 0.0, 0.0, 1.0];
+    let orthonormal = (0..3).all(|i| {
+        (0..3).all(|k| {
+            let dot: f64 = (0..3).map(|j| t[j][i] * t[j][k]).sum();
+            (dot - f64::from(u8::from(i == k))).abs() <= tol
+        })
+    });
+    let det = t[0][0] * (t[1][1] * t[2][2] - t[1][2] * t[2][1])
+        - t[0][1] * (t[1][0] * t[2][2] - t[1][2] * t[2][0])
+        + t[0][2] * (t[1][0] * t[2][1] - t[1][1] * t[2][0]);
+    last && orthonormal && (det - 1.0).abs() <= tol
+}
+
+/// Relative rotation error in degrees, `acos(clamp((tr(R_estᵀ R_gt) − 1) / 2, −1, 1))`
+/// (facts §6.6).
+pub fn rre_deg(est: &Matrix4, gt: &Matrix4) -> f64 {
+    let trace: f64 = (0..3)
+        .flat_map(|i| (0..3).map(move |k| (i, k)))
+        .map(|(i, k)| est[k][i] * gt[k][i])
+        .sum();
+    ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+/// Relative translation error in metres, `‖t_gt − t_est‖₂` (facts §6.6).
+pub fn rte_m(est: &Matrix4, gt: &Matrix4) -> f64 {
+    (0..3)
+        .map(|i| (est[i][3] - gt[i][3]).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// Rotation about the unit axis `axis` by `angle` radians (Rodrigues), with translation `t`.
+pub fn axis_angle(axis: [f64; 3], angle: f64, t: [f64; 3]) -> Matrix4 {
+    let n = (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]).sqrt();
+    let [x, y, z] = axis.map(|a| a / n);
+    let (s, c) = angle.sin_cos();
+    let v = 1.0 - c;
+    [
+        [c + x * x * v, x * y * v - z * s, x * z * v + y * s, t[0]],
+        [y * x * v + z * s, c + y * y * v, y * z * v - x * s, t[1]],
+        [z * x * v - y * s, z * y * v + x * s, c + z * z * v, t[2]],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn errors_of_known_offsets() {
+        let gt = axis_angle([0.0, 0.0, 1.0], 0.3, [1.0, 2.0, 3.0]);
+        let est = compose(
+            &axis_angle([1.0, 0.0, 0.0], 4f64.to_radians(), [0.0; 3]),
+            &gt,
+        );
+        assert!((rre_deg(&est, &gt) - 4.0).abs() < 1e-9);
+        let mut shifted = gt;
+        shifted[0][3] += 3.0;
+        shifted[2][3] -= 4.0;
+        assert!((rte_m(&shifted, &gt) - 5.0).abs() < 1e-12);
+        assert_eq!(rre_deg(&gt, &gt), 0.0);
+    }
+
+    #[test]
+    fn inverse_composes_to_identity() {
+        let t = axis_angle([1.0, -2.0, 0.5], 1.1, [4.0, -1.0, 2.5]);
+        assert!(is_rigid(&t, 1e-12));
+        let id = compose(&t, &inverse(&t));
+        for i in 0..4 {
+            for k in 0..4 {
+                assert!((id[i][k] - IDENTITY[i][k]).abs() < 1e-12);
+            }
+        }
+        let mut bad = t;
+        bad[0][0] *= 1.01;
+        assert!(!is_rigid(&bad, 1e-6));
+        let p = apply(&t, [1.0, 2.0, 3.0]);
+        let back = apply(&inverse(&t), p);
+        assert!((back[2] - 3.0).abs() < 1e-12);
+    }
+}
