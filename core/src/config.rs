@@ -222,17 +222,26 @@ pub enum Preset {
     GeoTransformer3DMatchSmall,
     /// `SpealKittiSmall`: the reduced KITTI layout with a 16-point skeleton branch.
     SpealKittiSmall,
+    /// Compact SPEAL layout for LiDAR, trained on CPU (4 stages, init 32, hidden 64, N_s 32).
+    SpealLidar,
+    /// The GeoTransformer ablation of [`Preset::SpealLidar`] (N_s = 0).
+    GeoTransformerLidar,
+    /// The smallest SPEAL layout, for tests (init 8, one self/cross block, N_s 8).
+    SpealTiny,
 }
 
 impl Preset {
     /// Every preset.
-    pub const ALL: [Preset; 6] = [
+    pub const ALL: [Preset; 9] = [
         Preset::GeoTransformerKitti,
         Preset::GeoTransformer3DMatch,
         Preset::SpealKitti,
         Preset::GeoTransformerKittiSmall,
         Preset::GeoTransformer3DMatchSmall,
         Preset::SpealKittiSmall,
+        Preset::SpealLidar,
+        Preset::GeoTransformerLidar,
+        Preset::SpealTiny,
     ];
 
     /// Preset name as used on the command line.
@@ -244,6 +253,9 @@ impl Preset {
             Preset::GeoTransformerKittiSmall => "geotransformer-kitti-small",
             Preset::GeoTransformer3DMatchSmall => "geotransformer-3dmatch-small",
             Preset::SpealKittiSmall => "speal-kitti-small",
+            Preset::SpealLidar => "speal-lidar",
+            Preset::GeoTransformerLidar => "geotransformer-lidar",
+            Preset::SpealTiny => "speal-tiny",
         }
     }
 
@@ -268,6 +280,13 @@ impl Preset {
                 c.skeleton.num_kept = 8;
                 c
             }
+            Preset::SpealLidar => ModelConfig::speal_lidar(),
+            Preset::GeoTransformerLidar => {
+                let mut c = ModelConfig::speal_lidar();
+                c.skeleton.num_skeleton = 0;
+                c
+            }
+            Preset::SpealTiny => ModelConfig::speal_tiny(),
         }
     }
 }
@@ -383,6 +402,54 @@ impl ModelConfig {
     pub const fn speal_kitti() -> ModelConfig {
         let mut c = Self::geotransformer_kitti();
         c.skeleton.num_skeleton = 64;
+        c
+    }
+
+    /// Compact SPEAL layout for LiDAR scans at 0.3 m voxels, sized to train on a CPU: the KITTI
+    /// pyramid cut to 4 stages (superpoints on a 2.4 m grid, σ_d = τ = 2.4 m), init 32 (GroupNorm
+    /// 16), fine 128, transformer 512 → 64 (4 heads) → 128, `[self, cross] × 3`, N_s 32
+    /// (MLP 128, 64; N_cs 32, N_k 16), patches of 64 points. Neighbour limits are the KITTI
+    /// preset's first four until calibrated on training data (facts §1.7).
+    pub const fn speal_lidar() -> ModelConfig {
+        let mut c = Self::speal_kitti();
+        c.backbone.num_stages = 4;
+        c.backbone.init_dim = 32;
+        c.backbone.group_norm = 16;
+        c.backbone.output_dim = 128;
+        c.backbone.neighbor_limits = limits([55, 52, 47, 43]);
+        c.transformer.input_dim = 32 << 4;
+        c.transformer.hidden_dim = 64;
+        c.transformer.output_dim = 128;
+        c.transformer.sigma_d = 2.4;
+        c.skeleton.num_skeleton = 32;
+        c.skeleton.sigma_d = 2.4;
+        c.skeleton.mlp_hidden = [128, 64];
+        c.skeleton.num_correspondences = 32;
+        c.skeleton.num_kept = 16;
+        c.skeleton.spectral_tau = 2.4;
+        c.matching.num_points_in_patch = 64;
+        c
+    }
+
+    /// The smallest SPEAL layout, for tests: [`ModelConfig::speal_lidar`]'s pyramid with init 8
+    /// (GroupNorm 4), fine 32, transformer 128 → 32 (2 heads) → 32, one self and one cross
+    /// block, N_s 8 (MLP 32, 16; N_cs 8, N_k 4), 128 superpoint correspondences, patches of 32.
+    pub const fn speal_tiny() -> ModelConfig {
+        let mut c = Self::speal_lidar();
+        c.backbone.init_dim = 8;
+        c.backbone.group_norm = 4;
+        c.backbone.output_dim = 32;
+        c.transformer.input_dim = 8 << 4;
+        c.transformer.hidden_dim = 32;
+        c.transformer.output_dim = 32;
+        c.transformer.num_heads = 2;
+        c.transformer.blocks = BlockList::self_cross(1);
+        c.skeleton.num_skeleton = 8;
+        c.skeleton.mlp_hidden = [32, 16];
+        c.skeleton.num_correspondences = 8;
+        c.skeleton.num_kept = 4;
+        c.matching.num_correspondences = 128;
+        c.matching.num_points_in_patch = 32;
         c
     }
 

@@ -58,8 +58,9 @@ impl BaseConfig {
     }
 }
 
-/// Whether `preset` has GeoTransformer's KITTI layout, whose neighbour limits were never
-/// published (facts §1.7, §8 item 19).
+/// Whether `preset` has GeoTransformer's KITTI layout (or one of the project's LiDAR layouts
+/// derived from it), whose neighbour limits were never published (facts §1.7, §8 item 19) and
+/// must come from a calibration.
 pub fn is_kitti_layout(preset: Preset) -> bool {
     matches!(
         preset,
@@ -67,6 +68,9 @@ pub fn is_kitti_layout(preset: Preset) -> bool {
             | Preset::SpealKitti
             | Preset::GeoTransformerKittiSmall
             | Preset::SpealKittiSmall
+            | Preset::SpealLidar
+            | Preset::GeoTransformerLidar
+            | Preset::SpealTiny
     )
 }
 
