@@ -177,6 +177,43 @@ pub fn read_checkpoint(path: &Path) -> Result<StateDict, ImportError> {
 }
 
 /// Reads every tensor of a safetensors file as f32 (f32, f16, bf16 and f64 are accepted).
+/// Writes `state` as a safetensors file of f32 tensors under its keys (the official PyTorch
+/// names), so that `speal export --from FILE` and the official code can load it; `metadata`
+/// goes into the header's `__metadata__`. Written to a sibling temporary file first and renamed,
+/// so an interrupted write never leaves a truncated file under `path`.
+pub fn write_safetensors(
+    state: &StateDict,
+    metadata: Option<std::collections::HashMap<String, String>>,
+    path: &Path,
+) -> Result<(), ImportError> {
+    use safetensors::{Dtype, tensor::TensorView};
+    let p = path.display().to_string();
+    let format = |reason: String| ImportError::Format {
+        path: p.clone(),
+        reason,
+    };
+    let bytes: Vec<(&String, Vec<u8>, &[usize])> = state
+        .tensors
+        .iter()
+        .map(|(k, t)| {
+            let b = t.values.iter().flat_map(|v| v.to_le_bytes()).collect();
+            (k, b, t.shape.as_slice())
+        })
+        .collect();
+    let mut views = Vec::with_capacity(bytes.len());
+    for (k, b, shape) in &bytes {
+        let view = TensorView::new(Dtype::F32, shape.to_vec(), b)
+            .map_err(|e| format(format!("tensor {k}: {e}")))?;
+        views.push((k.as_str(), view));
+    }
+    let data = safetensors::serialize(views, metadata)
+        .map_err(|e| format(format!("serialising: {e}")))?;
+    let tmp = path.with_extension("safetensors.partial");
+    let io = |e: std::io::Error| format(format!("writing: {e}"));
+    std::fs::write(&tmp, data).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
 pub fn read_safetensors(path: &Path) -> Result<StateDict, ImportError> {
     use safetensors::{Dtype, SafeTensors};
     let p = path.display().to_string();
