@@ -13,7 +13,7 @@
 //! `d = −1` exactly when `det(V Uᵀ) < 0`, and gives the identity for `H = 0`, a non-finite `H`
 //! or an SVD that does not converge.
 
-use burn::tensor::{Bool, DType, Device, Int, Tensor};
+use burn::tensor::{Bool, DType, Device, Int, Tensor, TensorData};
 use speal_core::ModelConfig;
 use speal_core::input::Point;
 use speal_core::registration::kabsch;
@@ -87,7 +87,7 @@ fn input(msg: String) -> ReferenceError {
 
 /// Gathered patch features `[P, K, c]` (zero rows at padding slots) and slot validity
 /// `[P, K]` of one cloud; a slot index above `N_f` is an error.
-fn gather_patches(
+pub fn gather_patches(
     cloud: &FineCloud<'_>,
     patches: &[u32],
     k: usize,
@@ -136,17 +136,28 @@ pub fn optimal_transport(
     alpha: f32,
     iterations: usize,
 ) -> Tensor<3> {
+    let alpha = Tensor::<1>::from_data(TensorData::new(vec![alpha], [1]), &scores.device());
+    optimal_transport_with(scores, ref_valid, src_valid, alpha, iterations)
+}
+
+/// [`optimal_transport`] with the dustbin score as a one-element tensor, so that training
+/// learns it (`optimal_transport.alpha`, facts §5.4).
+pub fn optimal_transport_with(
+    scores: Tensor<3>,
+    ref_valid: Tensor<2, Bool>,
+    src_valid: Tensor<2, Bool>,
+    alpha: Tensor<1>,
+    iterations: usize,
+) -> Tensor<3> {
     let device = scores.device();
     let [p, k, _] = scores.dims();
     let n = k + 1;
     if p == 0 {
         return tensor_f64(Vec::new(), [0, n, n], &device);
     }
-    let f64_full =
-        |shape: [usize; 3], v: f64| tensor_f64(vec![v; shape.iter().product()], shape, &device);
-    let alpha = f64::from(alpha);
-    let top = Tensor::cat(vec![scores.cast(DType::F64), f64_full([p, k, 1], alpha)], 2);
-    let z = Tensor::cat(vec![top, f64_full([p, 1, n], alpha)], 1);
+    let alpha = alpha.cast(DType::F64).reshape([1, 1, 1]);
+    let top = Tensor::cat(vec![scores.cast(DType::F64), alpha.clone().expand([p, k, 1])], 2);
+    let z = Tensor::cat(vec![top, alpha.expand([p, 1, n])], 1);
     let with_dustbin = |m: Tensor<2, Bool>| {
         let yes = Tensor::<2, Int>::ones([p, 1], &device).equal_elem(1);
         Tensor::cat(vec![m, yes], 1)
