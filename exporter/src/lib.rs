@@ -1,6 +1,7 @@
 //! The std side of speal-rs without burn: blob writer, checkpoint import, point cloud I/O and
 //! the library behind the `speal` command-line tool (crate `speal-cli`).
 
+pub mod baseline;
 pub mod blob;
 pub mod cloud;
 pub mod dataset;
@@ -9,3 +10,4 @@ pub mod export;
 pub mod geometry;
 pub mod import;
 pub mod info;
+pub mod view;

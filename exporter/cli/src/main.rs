@@ -15,7 +15,9 @@ use speal_exporter::export::{self, ExportOptions};
 use speal_exporter::import::BaseConfig;
 use speal_exporter::info;
 
+mod baseline;
 mod register;
+mod view;
 
 #[derive(Parser)]
 #[command(name = "speal", version, about = "SPEAL point cloud registration")]
@@ -38,6 +40,41 @@ enum Command {
     Train(Rest),
     /// Generate synthetic data (arrives with the trainer).
     Synth(Rest),
+    /// Classical baseline on a dataset: FPFH + RANSAC (+ ICP), evaluation JSON.
+    Baseline(BaselineArgs),
+    /// Render clouds (top and side views) into a PNG.
+    View(view::ViewArgs),
+}
+
+#[derive(Args)]
+#[command(
+    after_help = "Parameters of Open3D's global registration tutorial for voxel size v: normals within 2v (30 neighbours), FPFH within 5v (100 neighbours), RANSAC threshold 1.5v, edge checker 0.9, confidence 0.999; ICP threshold 0.4v. IR: fraction of the feature correspondences within --ir-radius under the ground truth."
+)]
+struct BaselineArgs {
+    /// Dataset folder (speal-dataset/1 manifest).
+    #[arg(long, value_name = "DIR")]
+    dataset: PathBuf,
+    /// Write the evaluation report (summary and one row per pair) as JSON.
+    #[arg(long, value_name = "OUT.json")]
+    json: Option<PathBuf>,
+    /// Refine with point-to-plane ICP.
+    #[arg(long)]
+    icp: bool,
+    /// Voxel size v in metres (default: 0.05 for the 3dmatch setting, else 0.3).
+    #[arg(long, value_name = "METRES")]
+    voxel: Option<f32>,
+    /// Only the first N pairs.
+    #[arg(long, value_name = "N")]
+    limit: Option<usize>,
+    /// RANSAC seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// RANSAC's sample cap (the confidence bound usually stops earlier).
+    #[arg(long, default_value_t = 100_000)]
+    max_iterations: u32,
+    /// Inlier-ratio radius in metres (default 2v).
+    #[arg(long, value_name = "METRES")]
+    ir_radius: Option<f64>,
 }
 
 #[derive(Args)]
@@ -92,6 +129,9 @@ struct RegisterArgs {
     /// RTE (metres).
     #[arg(long, value_name = "FILE")]
     gt: Option<PathBuf>,
+    /// Render the pair before and after alignment, with the correspondences, into a PNG.
+    #[arg(long, value_name = "OUT.png")]
+    png: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -149,6 +189,37 @@ fn main() -> ExitCode {
         Command::Export(a) => run_export(a),
         Command::Train(_) => not_yet("train", "the trainer"),
         Command::Synth(_) => not_yet("synth", "the trainer"),
+        Command::Baseline(a) => run_baseline(a),
+        Command::View(a) => match view::run(&a) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(msg) => {
+                eprintln!("speal view: {msg}");
+                ExitCode::from(EXIT_FAILURE)
+            }
+        },
+    }
+}
+
+fn run_baseline(a: BaselineArgs) -> ExitCode {
+    let req = baseline::Request {
+        dataset: &a.dataset,
+        json: a.json.as_deref(),
+        icp: a.icp,
+        voxel: a.voxel,
+        limit: a.limit,
+        seed: a.seed,
+        max_iterations: a.max_iterations,
+        ir_radius: a.ir_radius,
+    };
+    match baseline::run(&req) {
+        Ok(r) => {
+            print!("{}", baseline::summary_text(&r));
+            ExitCode::SUCCESS
+        }
+        Err(msg) => {
+            eprintln!("speal baseline: {msg}");
+            ExitCode::from(EXIT_FAILURE)
+        }
     }
 }
 
@@ -172,6 +243,7 @@ fn run_register(a: RegisterArgs) -> ExitCode {
         json: a.json.as_deref(),
         dump: a.dump.as_deref(),
         gt: a.gt.as_deref(),
+        png: a.png.as_deref(),
     };
     match register::run(&req) {
         Ok(()) => ExitCode::SUCCESS,

@@ -40,6 +40,8 @@ pub struct Request<'a> {
     pub dump: Option<&'a Path>,
     /// Ground-truth transform.
     pub gt: Option<&'a Path>,
+    /// PNG picture of the pair before and after alignment.
+    pub png: Option<&'a Path>,
 }
 
 /// Rotation error (degrees) and translation error (metres) of `t` against `gt`.
@@ -224,7 +226,31 @@ pub fn run(req: &Request<'_>) -> Res<()> {
     if let Some(dir) = req.dump {
         dump(dir, &out)?;
     }
+    if let Some(path) = req.png {
+        picture(path, req, &ref_points, &src, &out)?;
+    }
     Ok(())
+}
+
+/// The pair before and after alignment with the dense correspondences drawn.
+fn picture(
+    path: &Path,
+    req: &Request<'_>,
+    ref_points: &[Point],
+    src: &[Point],
+    out: &RegisterOutput<'_>,
+) -> Res<()> {
+    use speal_exporter::view;
+    let name = |p: &Path| p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned());
+    let c = &out.correspondences;
+    let matches: Vec<(Point, Point)> = c.src_points.iter().copied().zip(c.ref_points.iter().copied()).collect();
+    let panels = view::registration_panels(
+        (&name(req.reference), ref_points),
+        (&name(req.src), src),
+        &geometry::from_f32(&out.transform),
+        &matches,
+    );
+    view::write_png(&panels, &view::Style::default(), path).map_err(|e| Failure(e.to_string()))
 }
 
 fn engine_message(e: &Error, req: &Request<'_>) -> String {
