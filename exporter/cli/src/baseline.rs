@@ -100,7 +100,9 @@ pub fn summary_text(r: &Report) -> String {
             opt(p.ir, ""),
             p.inliers.map_or("-".into(), |v| v.to_string()),
             opt(p.time_s, " s"),
-            p.error.as_ref().map_or(String::new(), |e| format!(" ({e})")),
+            p.error
+                .as_ref()
+                .map_or(String::new(), |e| format!(" ({e})")),
         );
     }
     let m = &r.summary;

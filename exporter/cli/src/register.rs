@@ -241,9 +241,19 @@ fn picture(
     out: &RegisterOutput<'_>,
 ) -> Res<()> {
     use speal_exporter::view;
-    let name = |p: &Path| p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned());
+    let name = |p: &Path| {
+        p.file_name().map_or_else(
+            || p.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        )
+    };
     let c = &out.correspondences;
-    let matches: Vec<(Point, Point)> = c.src_points.iter().copied().zip(c.ref_points.iter().copied()).collect();
+    let matches: Vec<(Point, Point)> = c
+        .src_points
+        .iter()
+        .copied()
+        .zip(c.ref_points.iter().copied())
+        .collect();
     let panels = view::registration_panels(
         (&name(req.reference), ref_points),
         (&name(req.src), src),

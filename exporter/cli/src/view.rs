@@ -9,8 +9,10 @@ use speal_exporter::view::{self, Style};
 
 /// Arguments of `speal view`.
 #[derive(Args)]
-#[command(after_help = "Clouds: .ply, .pcd, .las, .laz, KITTI .bin, .npy, .xyz, .txt. \
-Large clouds are drawn as an even subsample of --max-points points each.")]
+#[command(
+    after_help = "Clouds: .ply, .pcd, .las, .laz, KITTI .bin, .npy, .xyz, .txt. \
+Large clouds are drawn as an even subsample of --max-points points each."
+)]
 pub struct ViewArgs {
     /// Clouds to draw.
     #[arg(required = true, value_name = "CLOUD")]
@@ -32,15 +34,24 @@ pub struct ViewArgs {
 /// Runs the command; the error names the file and the reason.
 pub fn run(a: &ViewArgs) -> Result<(), String> {
     if a.width < 64 || a.height < 64 || a.width > 8192 || a.height > 8192 {
-        return Err(format!("--width/--height {}×{}: each must be 64..=8192 pixels", a.width, a.height));
+        return Err(format!(
+            "--width/--height {}×{}: each must be 64..=8192 pixels",
+            a.width, a.height
+        ));
     }
     let mut clouds = Vec::new();
     for path in &a.clouds {
         let c = read_cloud(path).map_err(|e| e.to_string())?;
         if c.points.is_empty() {
-            return Err(format!("{}: the cloud has no (finite) points", path.display()));
+            return Err(format!(
+                "{}: the cloud has no (finite) points",
+                path.display()
+            ));
         }
-        let label = path.file_name().map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into_owned());
+        let label = path.file_name().map_or_else(
+            || path.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
         clouds.push((label, c.points));
     }
     let style = Style {

@@ -30,7 +30,10 @@ fn orthonormalise(t: &mut [[f64; 4]; 4]) {
     let r = speal_core::registration::kabsch::rotation(&mt);
     for i in 0..3 {
         for j in 0..3 {
-            assert!((r[i][j] - t[i][j]).abs() < 1e-3, "the given rotation is far from rigid");
+            assert!(
+                (r[i][j] - t[i][j]).abs() < 1e-3,
+                "the given rotation is far from rigid"
+            );
             t[i][j] = r[i][j];
         }
     }
@@ -80,7 +83,11 @@ fn baseline_registers_the_five_3dmatch_pairs() {
         .arg(&json)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let rows = r["pairs"].as_array().unwrap();
     assert_eq!(rows.len(), 5);
@@ -105,20 +112,36 @@ fn baseline_limit_and_icp_and_failures() {
     dataset_3dmatch(dir.path());
     let json = dir.path().join("r.json");
     let out = speal()
-        .args(["baseline", "--icp", "--limit", "1", "--seed", "5", "--dataset"])
+        .args([
+            "baseline",
+            "--icp",
+            "--limit",
+            "1",
+            "--seed",
+            "5",
+            "--dataset",
+        ])
         .arg(dir.path())
         .arg("--json")
         .arg(&json)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(r["pairs"].as_array().unwrap().len(), 1);
     assert_eq!(r["pairs"][0]["success"], true);
 
     // No dataset: exit 1, the message names the folder.
     let missing = dir.path().join("nothing-here");
-    let out = speal().args(["baseline", "--dataset"]).arg(&missing).output().unwrap();
+    let out = speal()
+        .args(["baseline", "--dataset"])
+        .arg(&missing)
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("nothing-here"));
     // A voxel that is not a length: exit 1.
@@ -127,9 +150,16 @@ fn baseline_limit_and_icp_and_failures() {
         .arg(dir.path())
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // A missing cloud keeps its row as a failure with the file named.
-    let first = dir.path().join("fragments_2p5cm__7-scenes-redkitchen__cloud_bin_0.npy");
+    let first = dir
+        .path()
+        .join("fragments_2p5cm__7-scenes-redkitchen__cloud_bin_0.npy");
     std::fs::remove_file(&first).unwrap();
     let out = speal()
         .args(["baseline", "--limit", "1", "--dataset"])
@@ -141,7 +171,12 @@ fn baseline_limit_and_icp_and_failures() {
     assert!(out.status.success());
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(r["pairs"][0]["success"], false);
-    assert!(r["pairs"][0]["error"].as_str().unwrap().contains("cloud_bin_0.npy"));
+    assert!(
+        r["pairs"][0]["error"]
+            .as_str()
+            .unwrap()
+            .contains("cloud_bin_0.npy")
+    );
     assert_eq!(r["summary"]["rr"], 0.0);
 }
 
@@ -159,7 +194,11 @@ fn view_renders_two_clouds_in_their_colours() {
         .args(["--width", "500", "--height", "400"])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let img = image::open(&png).unwrap().to_rgb8();
     assert_eq!(img.dimensions(), (1000, 400));
     let has = |c: [u8; 3]| img.pixels().filter(|p| p.0 == c).count();
@@ -177,4 +216,50 @@ fn view_renders_two_clouds_in_their_colours() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("absent.ply"));
     let out = speal().arg("view").arg("--png").arg(&png).output().unwrap();
     assert_eq!(out.status.code(), Some(2), "no cloud is a usage error");
+}
+
+#[test]
+fn register_png_draws_the_pair_and_its_correspondences() {
+    let case = shared().join("golden/geotransformer_3dmatch_small");
+    let dir = tempfile::tempdir().unwrap();
+    let blob = dir.path().join("m.speal");
+    let out = speal()
+        .arg("export")
+        .arg("--from")
+        .arg(case.join("model.safetensors"))
+        .args(["--preset", "geotransformer-3dmatch-small", "-o"])
+        .arg(&blob)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let png = dir.path().join("r.png");
+    let out = speal()
+        .arg("register")
+        .arg("--model")
+        .arg(&blob)
+        .arg(case.join("input/src.npy"))
+        .arg(case.join("input/ref.npy"))
+        .arg("--png")
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let img = image::open(&png).unwrap().to_rgb8();
+    let style = speal_exporter::view::Style::default();
+    assert_eq!(img.dimensions(), (2 * style.panel.0, 2 * style.panel.1));
+    let has = |c: [u8; 3]| img.pixels().filter(|p| p.0 == c).count();
+    assert!(has(speal_exporter::view::palette(0)) > 1000);
+    assert!(has(speal_exporter::view::palette(1)) > 1000);
+    assert!(
+        has(speal_exporter::view::LINE_COLOR) > 500,
+        "correspondence lines"
+    );
 }

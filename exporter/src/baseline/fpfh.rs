@@ -243,8 +243,13 @@ mod tests {
     fn pair_features_match_hand_computed_values() {
         // p_s at 0 with n_s = z, p_t at x with n_t tilted by 45° towards x in the xz plane.
         let s = std::f64::consts::FRAC_1_SQRT_2;
-        let f = pair_features(&[0.0; 3], &[0.0, 0.0, 1.0], &[1.0, 0.0, 0.0], &[s as f32, 0.0, s as f32])
-            .unwrap();
+        let f = pair_features(
+            &[0.0; 3],
+            &[0.0, 0.0, 1.0],
+            &[1.0, 0.0, 0.0],
+            &[s as f32, 0.0, s as f32],
+        )
+        .unwrap();
         // n_t · d = s, n_s · d = 0: n_t is closer to the line, so the pair is swapped:
         // u = n_t, d = −x, computed by hand:
         // v = u × (−x) = (s,0,s) × (−1,0,0) = (0·0 − s·0, s·(−1) − s·0, s·0 − 0·(−1)) = (0, −s, 0),
@@ -254,14 +259,27 @@ mod tests {
         assert!((f[1] + s).abs() < 1e-6, "{f:?}");
         assert!((f[2] + PI / 4.0).abs() < 1e-6, "{f:?}");
         // Parallel normals on a plane: α = 0, φ = 0, θ = 0.
-        let g = pair_features(&[0.0; 3], &[0.0, 0.0, 1.0], &[0.0, 2.0, 0.0], &[0.0, 0.0, 1.0])
-            .unwrap();
+        let g = pair_features(
+            &[0.0; 3],
+            &[0.0, 0.0, 1.0],
+            &[0.0, 2.0, 0.0],
+            &[0.0, 0.0, 1.0],
+        )
+        .unwrap();
         assert!(g.iter().all(|v| v.abs() < 1e-9), "{g:?}");
         // n_t turned about d by 90°: n_s = z, n_t = y, d = x (both normals ⟂ d, no swap).
         // v = z × x = y, w = z × y = −x; α = v · n_t = 1, φ = 0, θ = atan2(−x · y, z · y) = 0.
-        let h = pair_features(&[0.0; 3], &[0.0, 0.0, 1.0], &[3.0, 0.0, 0.0], &[0.0, 1.0, 0.0])
-            .unwrap();
-        assert!((h[0] - 1.0).abs() < 1e-9 && h[1].abs() < 1e-9 && h[2].abs() < 1e-9, "{h:?}");
+        let h = pair_features(
+            &[0.0; 3],
+            &[0.0, 0.0, 1.0],
+            &[3.0, 0.0, 0.0],
+            &[0.0, 1.0, 0.0],
+        )
+        .unwrap();
+        assert!(
+            (h[0] - 1.0).abs() < 1e-9 && h[1].abs() < 1e-9 && h[2].abs() < 1e-9,
+            "{h:?}"
+        );
         // A θ off zero without a swap: n_s = (s, 0, s) (45° to d = x), n_t = (½, 0, −√3/2)
         // (60° to d, farther). v = u × x = (0, s, 0) → (0, 1, 0), w = u × v = (−s, 0, s);
         // α = 0, φ = s, θ = atan2(w · n_t, u · n_t) = atan2(−(1 + √3)s/2, (1 − √3)s/2) = −7π/12
@@ -279,7 +297,15 @@ mod tests {
         // Coincident points have no frame.
         assert!(pair_features(&[1.0; 3], &[0.0, 0.0, 1.0], &[1.0; 3], &[0.0, 0.0, 1.0]).is_none());
         // n_s ∥ d and n_t ∥ d: no frame.
-        assert!(pair_features(&[0.0; 3], &[1.0, 0.0, 0.0], &[1.0, 0.0, 0.0], &[1.0, 0.0, 0.0]).is_none());
+        assert!(
+            pair_features(
+                &[0.0; 3],
+                &[1.0, 0.0, 0.0],
+                &[1.0, 0.0, 0.0],
+                &[1.0, 0.0, 0.0]
+            )
+            .is_none()
+        );
     }
 
     #[test]
@@ -303,7 +329,9 @@ mod tests {
         let got = fpfh(&pts, &nrm, radius, max_nn);
 
         let d = |a: &Point, b: &Point| {
-            ((a[0] - b[0]) as f64).hypot((a[1] - b[1]) as f64).hypot((a[2] - b[2]) as f64)
+            ((a[0] - b[0]) as f64)
+                .hypot((a[1] - b[1]) as f64)
+                .hypot((a[2] - b[2]) as f64)
         };
         let brute_nn: Vec<Vec<usize>> = (0..pts.len())
             .map(|i| {
@@ -352,13 +380,19 @@ mod tests {
                     want += s / k;
                 }
                 let g = got[i][b] as f64;
-                assert!((g - want).abs() <= 1e-3 * want.abs().max(1.0), "point {i} bin {b}: {g} vs {want}");
+                assert!(
+                    (g - want).abs() <= 1e-3 * want.abs().max(1.0),
+                    "point {i} bin {b}: {g} vs {want}"
+                );
                 if want > 0.0 {
                     nonzero_blocks += 1;
                 }
             }
         }
-        assert!(nonzero_blocks > 3 * pts.len(), "the test cloud must fill histograms");
+        assert!(
+            nonzero_blocks > 3 * pts.len(),
+            "the test cloud must fill histograms"
+        );
     }
 
     #[test]
@@ -391,9 +425,16 @@ mod tests {
         let rot = |p: &Point| {
             let q = crate::geometry::apply(&t, [p[0] as f64, p[1] as f64, p[2] as f64]);
             let o = crate::geometry::apply(&t, [0.0; 3]);
-            [(q[0] - o[0]) as f32, (q[1] - o[1]) as f32, (q[2] - o[2]) as f32]
+            [
+                (q[0] - o[0]) as f32,
+                (q[1] - o[1]) as f32,
+                (q[2] - o[2]) as f32,
+            ]
         };
-        let moved: Vec<Point> = pts.iter().map(|p| crate::geometry::apply_f32(&t, *p)).collect();
+        let moved: Vec<Point> = pts
+            .iter()
+            .map(|p| crate::geometry::apply_f32(&t, *p))
+            .collect();
         let moved_n: Vec<Point> = nrm.iter().map(rot).collect();
         let b = fpfh(&moved, &moved_n, 0.35, 20);
         let mut close = 0usize;

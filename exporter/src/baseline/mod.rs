@@ -32,9 +32,7 @@ pub use ransac::RansacParams;
 /// `kitti-cs` and `forest` (and any other or unknown setting).
 pub fn default_voxel(setting: Option<&str>) -> f32 {
     match setting {
-        Some(s) if s.eq_ignore_ascii_case("3dmatch") || s.eq_ignore_ascii_case("3dlomatch") => {
-            0.05
-        }
+        Some(s) if s.eq_ignore_ascii_case("3dmatch") || s.eq_ignore_ascii_case("3dlomatch") => 0.05,
         _ => 0.3,
     }
 }
@@ -77,7 +75,9 @@ pub enum BaselineError {
     #[error("the {0} cloud has a NaN or infinite coordinate")]
     NonFinite(&'static str),
     /// A cloud has fewer than 3 points after downsampling.
-    #[error("the {which} cloud has {points} point(s) after downsampling at {voxel} m (3 needed; try a smaller --voxel)")]
+    #[error(
+        "the {which} cloud has {points} point(s) after downsampling at {voxel} m (3 needed; try a smaller --voxel)"
+    )]
     TooFewPoints {
         /// `reference` or `source`.
         which: &'static str,
@@ -129,11 +129,23 @@ impl Outcome {
 /// Voxel centroids of `points` at voxel size `voxel` (core's grid subsampling).
 pub fn downsample(points: &[Point], voxel: f32) -> Result<Vec<Point>, BaselineError> {
     let mut scratch = vec![0u64; points.len()];
-    let voxels = grid::voxelize(points, voxel, &mut scratch).map_err(|_| BaselineError::BadVoxel(voxel))?;
+    let voxels =
+        grid::voxelize(points, voxel, &mut scratch).map_err(|_| BaselineError::BadVoxel(voxel))?;
     let mut out = vec![[0.0f32; 3]; voxels.len()];
     let n = voxels.write_centroids(&mut out);
     out.truncate(n);
     Ok(out)
+}
+
+/// A downsampled cloud with its normals and FPFH descriptors.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Described {
+    /// Voxel centroids.
+    pub points: Vec<Point>,
+    /// Their unit normals.
+    pub normals: Vec<Point>,
+    /// Their descriptors.
+    pub features: Vec<Feature>,
 }
 
 /// Downsampled points, their normals and FPFH descriptors at voxel size `voxel`.
@@ -141,7 +153,7 @@ pub fn describe(
     points: &[Point],
     voxel: f32,
     which: &'static str,
-) -> Result<(Vec<Point>, Vec<Point>, Vec<Feature>), BaselineError> {
+) -> Result<Described, BaselineError> {
     if points.iter().flatten().any(|c| !c.is_finite()) {
         return Err(BaselineError::NonFinite(which));
     }
@@ -156,7 +168,11 @@ pub fn describe(
     let tree = fpfh::PointTree::new(&down);
     let normals = fpfh::normals(&down, &tree, 2.0 * voxel, 30);
     let features = fpfh::fpfh(&down, &normals, 5.0 * voxel, 100);
-    Ok((down, normals, features))
+    Ok(Described {
+        points: down,
+        normals,
+        features,
+    })
 }
 
 /// Nearest reference descriptor of every source descriptor: (source index, reference index).
@@ -167,7 +183,12 @@ pub fn match_features(src: &[Feature], reference: &[Feature]) -> Vec<(u32, u32)>
     let tree: ImmutableKdTree<f32, { fpfh::DIM }> = ImmutableKdTree::new_from_slice(reference);
     src.iter()
         .enumerate()
-        .map(|(i, f)| (i as u32, tree.nearest_one::<SquaredEuclidean>(f).item as u32))
+        .map(|(i, f)| {
+            (
+                i as u32,
+                tree.nearest_one::<SquaredEuclidean>(f).item as u32,
+            )
+        })
         .collect()
 }
 
@@ -177,8 +198,16 @@ pub fn register(reference: &[Point], src: &[Point], p: &Params) -> Result<Outcom
     if !(v > 0.0 && v.is_finite()) {
         return Err(BaselineError::BadVoxel(v));
     }
-    let (ref_points, ref_normals, ref_f) = describe(reference, v, "reference")?;
-    let (src_points, _, src_f) = describe(src, v, "source")?;
+    let Described {
+        points: ref_points,
+        normals: ref_normals,
+        features: ref_f,
+    } = describe(reference, v, "reference")?;
+    let Described {
+        points: src_points,
+        features: src_f,
+        ..
+    } = describe(src, v, "source")?;
     let matches = match_features(&src_f, &ref_f);
     let pairs: Vec<(Point, Point)> = matches
         .iter()
@@ -196,9 +225,15 @@ pub fn register(reference: &[Point], src: &[Point], p: &Params) -> Result<Outcom
         None => (geometry::IDENTITY, 0, 0),
     };
     if p.icp {
-        transform =
-            icp::point_to_plane(&src_points, &ref_points, &ref_normals, &transform, 0.4 * v, 30)
-                .transform;
+        transform = icp::point_to_plane(
+            &src_points,
+            &ref_points,
+            &ref_normals,
+            &transform,
+            0.4 * v,
+            30,
+        )
+        .transform;
     }
     Ok(Outcome {
         transform,
@@ -249,8 +284,16 @@ mod tests {
         let mut p = Params::new(0.05);
         p.seed = 3;
         let out = register(&reference, &src, &p).unwrap();
-        assert!(rre_deg(&out.transform, &gt) < 3.0, "{}", rre_deg(&out.transform, &gt));
-        assert!(rte_m(&out.transform, &gt) < 0.1, "{}", rte_m(&out.transform, &gt));
+        assert!(
+            rre_deg(&out.transform, &gt) < 3.0,
+            "{}",
+            rre_deg(&out.transform, &gt)
+        );
+        assert!(
+            rte_m(&out.transform, &gt) < 0.1,
+            "{}",
+            rte_m(&out.transform, &gt)
+        );
         let ir = out.inlier_ratio(&gt, 0.1).unwrap();
         assert!(ir > 0.0 && ir <= 1.0);
         // Under a transform far from the truth almost nothing is an inlier.
@@ -268,12 +311,25 @@ mod tests {
         let good = scene();
         assert_eq!(
             register(&good, &[[0.0; 3], [1.0; 3]], &p).unwrap_err(),
-            BaselineError::TooFewPoints { which: "source", points: 2, voxel: 0.05 }
+            BaselineError::TooFewPoints {
+                which: "source",
+                points: 2,
+                voxel: 0.05
+            }
         );
         let mut nan = good.clone();
         nan[5][1] = f32::NAN;
-        assert_eq!(register(&nan, &good, &p).unwrap_err(), BaselineError::NonFinite("reference"));
-        assert_eq!(register(&good, &good, &Params::new(0.0)).unwrap_err(), BaselineError::BadVoxel(0.0));
-        assert_eq!(register(&good, &good, &Params::new(f32::NAN)).unwrap_err().to_string().contains("voxel"), true);
+        assert_eq!(
+            register(&nan, &good, &p).unwrap_err(),
+            BaselineError::NonFinite("reference")
+        );
+        assert_eq!(
+            register(&good, &good, &Params::new(0.0)).unwrap_err(),
+            BaselineError::BadVoxel(0.0)
+        );
+        let msg = register(&good, &good, &Params::new(f32::NAN))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("--voxel"), "{msg}");
     }
 }

@@ -100,7 +100,10 @@ pub fn ransac(pairs: &[(Point, Point)], p: &RansacParams) -> Option<RansacResult
         }
         let t = fit(&sample);
         // Distance checker: the sample itself must fit.
-        if sample.iter().any(|(s, r)| kabsch::residual(&t, r, s) >= p.distance) {
+        if sample
+            .iter()
+            .any(|(s, r)| kabsch::residual(&t, r, s) >= p.distance)
+        {
             continue;
         }
         let inliers = count_inliers(&t, pairs, p.distance);

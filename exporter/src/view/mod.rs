@@ -6,12 +6,12 @@
 
 use std::path::{Path, PathBuf};
 
+use embedded_graphics::Drawable;
 use embedded_graphics::mono_font::MonoTextStyle;
 use embedded_graphics::mono_font::ascii::FONT_6X10;
 use embedded_graphics::pixelcolor::Rgb888;
 use embedded_graphics::prelude::{DrawTarget, OriginDimensions, Pixel, Point as EgPoint, Size};
 use embedded_graphics::text::{Baseline, Text};
-use embedded_graphics::Drawable;
 use plotters::prelude::*;
 use speal_core::input::Point;
 
@@ -137,10 +137,11 @@ const MARGIN: i32 = 12;
 /// Renders `panels` into an RGB image (row-major, 3 bytes per pixel); returns (pixels, w, h).
 pub fn render(panels: &[Panel], style: &Style) -> Result<(Vec<u8>, u32, u32), ViewError> {
     let finite = |p: &&Point| p.iter().all(|c| c.is_finite());
-    if !panels
-        .iter()
-        .any(|pn| pn.layers.iter().any(|l| l.points.iter().any(|p| finite(&p))))
-    {
+    if !panels.iter().any(|pn| {
+        pn.layers
+            .iter()
+            .any(|l| l.points.iter().any(|p| finite(&p)))
+    }) {
         return Err(ViewError::Empty);
     }
     let cols = style.columns.max(1);
@@ -152,10 +153,17 @@ pub fn render(panels: &[Panel], style: &Style) -> Result<(Vec<u8>, u32, u32), Vi
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         for (k, panel) in panels.iter().enumerate() {
-            let (x0, y0) = (((k as u32 % cols) * pw) as i32, ((k as u32 / cols) * ph) as i32);
+            let (x0, y0) = (
+                ((k as u32 % cols) * pw) as i32,
+                ((k as u32 / cols) * ph) as i32,
+            );
             let legend_h = LEGEND_ROW * panel.layers.len() as i32;
             let top = y0 + TITLE_H + legend_h + MARGIN;
-            let (left, right, bottom) = (x0 + MARGIN, x0 + pw as i32 - MARGIN, y0 + ph as i32 - MARGIN);
+            let (left, right, bottom) = (
+                x0 + MARGIN,
+                x0 + pw as i32 - MARGIN,
+                y0 + ph as i32 - MARGIN,
+            );
             let proj = panel.projection;
             // Bounds over all points and line ends.
             let mut lo = (f32::INFINITY, f32::INFINITY);
@@ -185,7 +193,12 @@ pub fn render(panels: &[Panel], style: &Style) -> Result<(Vec<u8>, u32, u32), Vi
                 [(x0 + 2, y0 + 2), (x0 + pw as i32 - 3, y0 + ph as i32 - 3)],
                 frame.stroke_width(1),
             ));
-            texts.push((x0 + 8, y0 + 5, format!("{} - {}", panel.title, proj.name()), [0, 0, 0]));
+            texts.push((
+                x0 + 8,
+                y0 + 5,
+                format!("{} - {}", panel.title, proj.name()),
+                [0, 0, 0],
+            ));
             for (i, layer) in panel.layers.iter().enumerate() {
                 let [r, g, b] = layer.color;
                 let c = RGBColor(r, g, b);
@@ -195,23 +208,39 @@ pub fn render(panels: &[Panel], style: &Style) -> Result<(Vec<u8>, u32, u32), Vi
                     let _ = root.draw(&Circle::new(px(p), radius, c.filled()));
                 }
                 let ly = y0 + TITLE_H + 4 + LEGEND_ROW * i as i32;
-                let _ = root.draw(&Rectangle::new([(x0 + 8, ly), (x0 + 16, ly + 8)], c.filled()));
-                texts.push((x0 + 22, ly, format!("{} ({} points)", layer.label, layer.points.len()), [0, 0, 0]));
+                let _ = root.draw(&Rectangle::new(
+                    [(x0 + 8, ly), (x0 + 16, ly + 8)],
+                    c.filled(),
+                ));
+                texts.push((
+                    x0 + 22,
+                    ly,
+                    format!("{} ({} points)", layer.label, layer.points.len()),
+                    [0, 0, 0],
+                ));
             }
             let [r, g, b] = LINE_COLOR;
             let lc = RGBColor(r, g, b);
             for (a, bpt) in subsample(&panel.lines, style.max_lines) {
                 if finite(&&a) && finite(&&bpt) {
-                    let _ = root.draw(&PathElement::new(vec![px(&a), px(&bpt)], lc.stroke_width(1)));
+                    let _ = root.draw(&PathElement::new(
+                        vec![px(&a), px(&bpt)],
+                        lc.stroke_width(1),
+                    ));
                 }
             }
         }
         let _ = root.present();
     }
-    let mut canvas = Canvas { buf: &mut buf, w, h };
+    let mut canvas = Canvas {
+        buf: &mut buf,
+        w,
+        h,
+    };
     for (x, y, text, [r, g, b]) in texts {
         let style = MonoTextStyle::new(&FONT_6X10, Rgb888::new(r, g, b));
-        let _ = Text::with_baseline(&text, EgPoint::new(x, y), style, Baseline::Top).draw(&mut canvas);
+        let _ =
+            Text::with_baseline(&text, EgPoint::new(x, y), style, Baseline::Top).draw(&mut canvas);
     }
     Ok((buf, w, h))
 }
@@ -219,11 +248,18 @@ pub fn render(panels: &[Panel], style: &Style) -> Result<(Vec<u8>, u32, u32), Vi
 /// Renders `panels` into the PNG file `path`.
 pub fn write_png(panels: &[Panel], style: &Style, path: &Path) -> Result<(), ViewError> {
     let (buf, w, h) = render(panels, style)?;
-    image::save_buffer_with_format(path, &buf, w, h, image::ColorType::Rgb8, image::ImageFormat::Png)
-        .map_err(|e| ViewError::Write {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })
+    image::save_buffer_with_format(
+        path,
+        &buf,
+        w,
+        h,
+        image::ColorType::Rgb8,
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| ViewError::Write {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })
 }
 
 /// The picture of `speal view`: every cloud in its colour, top view and side view side by side.
@@ -257,7 +293,11 @@ pub fn registration_panels(
     transform: &crate::geometry::Matrix4,
     matches: &[(Point, Point)],
 ) -> Vec<Panel> {
-    let moved: Vec<Point> = src.1.iter().map(|p| crate::geometry::apply_f32(transform, *p)).collect();
+    let moved: Vec<Point> = src
+        .1
+        .iter()
+        .map(|p| crate::geometry::apply_f32(transform, *p))
+        .collect();
     let moved_matches: Vec<(Point, Point)> = matches
         .iter()
         .map(|(s, r)| (crate::geometry::apply_f32(transform, *s), *r))
@@ -276,7 +316,10 @@ pub fn registration_panels(
             panels.push(Panel {
                 title: format!("{title}: {} correspondences", matches.len()),
                 projection,
-                layers: vec![layer(0, reference.0, reference.1), layer(1, src.0, src_points)],
+                layers: vec![
+                    layer(0, reference.0, reference.1),
+                    layer(1, src.0, src_points),
+                ],
                 lines: lines.clone(),
             });
         }
@@ -301,7 +344,10 @@ impl DrawTarget for Canvas<'_> {
     type Color = Rgb888;
     type Error = core::convert::Infallible;
 
-    fn draw_iter<I: IntoIterator<Item = Pixel<Rgb888>>>(&mut self, pixels: I) -> Result<(), Self::Error> {
+    fn draw_iter<I: IntoIterator<Item = Pixel<Rgb888>>>(
+        &mut self,
+        pixels: I,
+    ) -> Result<(), Self::Error> {
         use embedded_graphics::pixelcolor::RgbColor as _;
         for Pixel(p, c) in pixels {
             if p.x >= 0 && p.y >= 0 && (p.x as u32) < self.w && (p.y as u32) < self.h {
@@ -332,7 +378,10 @@ mod tests {
 
     #[test]
     fn clouds_picture_has_its_size_and_both_colours() {
-        let panels = clouds_panels(vec![("a.ply".into(), ring(0.0, 500)), ("b.ply".into(), ring(3.0, 500))]);
+        let panels = clouds_panels(vec![
+            ("a.ply".into(), ring(0.0, 500)),
+            ("b.ply".into(), ring(3.0, 500)),
+        ]);
         let style = Style::default();
         let (buf, w, h) = render(&panels, &style).unwrap();
         assert_eq!((w, h), (2 * style.panel.0, style.panel.1));
@@ -354,10 +403,18 @@ mod tests {
         let panels = vec![Panel {
             title: "t".into(),
             projection: Projection::Top,
-            layers: vec![Layer { points: ring(0.0, 4000), color: palette(2), label: "c".into() }],
+            layers: vec![Layer {
+                points: ring(0.0, 4000),
+                color: palette(2),
+                label: "c".into(),
+            }],
             lines: Vec::new(),
         }];
-        let style = Style { panel: (800, 400), columns: 1, ..Style::default() };
+        let style = Style {
+            panel: (800, 400),
+            columns: 1,
+            ..Style::default()
+        };
         let (buf, w, _) = render(&panels, &style).unwrap();
         let (mut xs, mut ys) = (Vec::new(), Vec::new());
         for (i, p) in buf.chunks(3).enumerate() {
@@ -376,8 +433,14 @@ mod tests {
         let reference = ring(0.0, 300);
         let gt = crate::geometry::axis_angle([0.0, 0.0, 1.0], 0.4, [2.0, 0.5, 0.0]);
         let inv = crate::geometry::inverse(&gt);
-        let src: Vec<Point> = reference.iter().map(|p| crate::geometry::apply_f32(&inv, *p)).collect();
-        let matches: Vec<(Point, Point)> = (0..300).step_by(10).map(|i| (src[i], reference[i])).collect();
+        let src: Vec<Point> = reference
+            .iter()
+            .map(|p| crate::geometry::apply_f32(&inv, *p))
+            .collect();
+        let matches: Vec<(Point, Point)> = (0..300)
+            .step_by(10)
+            .map(|i| (src[i], reference[i]))
+            .collect();
         let panels = registration_panels(("ref.ply", &reference), ("src.ply", &src), &gt, &matches);
         assert_eq!(panels.len(), 4);
         let (buf, w, h) = render(&panels, &Style::default()).unwrap();
@@ -392,6 +455,9 @@ mod tests {
     #[test]
     fn nothing_to_draw_is_an_error() {
         let panels = clouds_panels(vec![("e.ply".into(), vec![[f32::NAN; 3]])]);
-        assert!(matches!(render(&panels, &Style::default()), Err(ViewError::Empty)));
+        assert!(matches!(
+            render(&panels, &Style::default()),
+            Err(ViewError::Empty)
+        ));
     }
 }
