@@ -2,3 +2,4 @@
 //! backend.
 
 pub mod reference;
+pub mod train;
