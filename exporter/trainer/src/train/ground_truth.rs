@@ -125,9 +125,9 @@ fn patch_radius(patches: &Patches<'_>, m: usize) -> f32 {
 /// `get_node_correspondences` (facts §6.2) of `reference` against `source` under `transform`
 /// (src into ref): src centres and patch points moved by the transform; candidate pairs of
 /// non-empty patches with `ρ_a + ρ_b + r − ‖n_a − T n_b‖ > 0`; point pairs matched when the
-/// expanded squared distance is `< r²`; overlap = ½ (matched fraction of the valid ref points
-/// + matched fraction of the valid src points); the pairs with overlap `> 0` in row-major
-/// `(ref, src)` order.
+/// expanded squared distance is `< r²`; overlap = the mean of the matched fraction of the
+/// valid ref points and that of the valid src points; the pairs with overlap `> 0` in
+/// row-major `(ref, src)` order.
 pub fn patch_overlaps(
     reference: Patches<'_>,
     source: Patches<'_>,
@@ -352,6 +352,34 @@ pub fn sample_pairs(
     )
 }
 
+/// The patch slots of a point-matching batch (`P × K` per side, `[ref, src]`): the sampled
+/// superpoint pairs `nodes` first, then the sampled skeleton pairs `skeleton`, gathered from
+/// the patches of `gt` (patch size `k`). Errors on a pair outside the patches.
+pub fn batch_patches(
+    gt: &GroundTruth,
+    nodes: &Correspondences,
+    skeleton: &Correspondences,
+    k: usize,
+) -> Result<[Vec<u32>; 2]> {
+    let mut out = [Vec::new(), Vec::new()];
+    for (pairs, kind) in [(nodes, 0), (skeleton, 1)] {
+        for (&i, &j) in pairs.ref_index.iter().zip(&pairs.src_index) {
+            for (side, c) in [(0, i), (1, j)] {
+                let table = if kind == 0 {
+                    &gt.patches[side].nodes
+                } else {
+                    &gt.patches[side].skeleton
+                };
+                let row = table
+                    .get(c as usize * k..(c as usize + 1) * k)
+                    .ok_or_else(|| input(format!("pair centre {c} outside the patches")))?;
+                out[side].extend_from_slice(row);
+            }
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -424,8 +452,7 @@ mod tests {
 
     fn assert_same(found: &Correspondences, expected: &[(u32, u32, f64)]) {
         assert_eq!(found.len(), expected.len(), "{found:?} vs {expected:?}");
-        for p in 0..found.len() {
-            let (i, j, o) = expected[p];
+        for (p, &(i, j, o)) in expected.iter().enumerate() {
             assert_eq!((found.ref_index[p], found.src_index[p]), (i, j));
             assert!((f64::from(found.overlap[p]) - o).abs() < 1e-6, "{p}: {o}");
         }
@@ -501,6 +528,28 @@ mod tests {
             assert!(!expected.is_empty(), "seed {seed}");
             assert_same(&gt.skeleton, &expected);
         }
+    }
+
+    #[test]
+    fn batch_patches_lists_nodes_then_skeleton() {
+        let p = pair(5);
+        let gt = ground_truth(clouds(&p), 8, &p.t, 0.3).unwrap();
+        let nodes = gt.nodes.subset(&[0, gt.nodes.len() - 1]);
+        let skel = gt.skeleton.subset(&[0]);
+        let [r, s] = batch_patches(&gt, &nodes, &skel, 8).unwrap();
+        assert_eq!((r.len(), s.len()), (24, 24));
+        let (i, j) = (nodes.ref_index[1] as usize, nodes.src_index[1] as usize);
+        assert_eq!(r[8..16], gt.patches[0].nodes[i * 8..(i + 1) * 8]);
+        assert_eq!(s[8..16], gt.patches[1].nodes[j * 8..(j + 1) * 8]);
+        let (i, j) = (skel.ref_index[0] as usize, skel.src_index[0] as usize);
+        assert_eq!(r[16..], gt.patches[0].skeleton[i * 8..(i + 1) * 8]);
+        assert_eq!(s[16..], gt.patches[1].skeleton[j * 8..(j + 1) * 8]);
+        let far = Correspondences {
+            ref_index: vec![99],
+            src_index: vec![0],
+            overlap: vec![0.5],
+        };
+        assert!(batch_patches(&gt, &far, &skel, 8).is_err());
     }
 
     #[test]

@@ -257,7 +257,10 @@ pub fn point_matching_labels(
     radius: f32,
 ) -> Result<Vec<bool>> {
     let k = batch.k;
-    if k == 0 || batch.ref_knn.len() != batch.src_knn.len() || batch.ref_knn.len() % k != 0 {
+    if k == 0
+        || batch.ref_knn.len() != batch.src_knn.len()
+        || !batch.ref_knn.len().is_multiple_of(k)
+    {
         return Err(input(format!(
             "point matching: {} ref and {} src slots for patches of {k}",
             batch.ref_knn.len(),
@@ -650,6 +653,62 @@ mod tests {
         }
         assert!(point_matching_loss(tensor(&q, [2, 3, 3]), &[false; 18]).is_err());
         assert!(point_matching_loss(tensor(&q, [2, 3, 3]), &labels[..9]).is_err());
+    }
+
+    #[test]
+    fn point_matching_loss_trains_the_transport_scores() {
+        use crate::reference::registration::optimal_transport;
+        let (p, k) = (2, 3);
+        let mut t = IDENTITY;
+        t[1][3] = -0.5;
+        let ref_fine = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [0.0, 2.0, 0.0],
+            [3.0, 3.0, 3.0],
+        ];
+        let src_fine = [[0.0, 0.5, 0.0], [1.0, 0.6, 0.0], [5.0, 5.0, 5.0]];
+        let batch = PatchBatch {
+            ref_fine: &ref_fine,
+            src_fine: &src_fine,
+            ref_knn: &[0, 1, 2, 1, 3, 4],
+            src_knn: &[0, 1, 2, 2, 0, 3],
+            k,
+        };
+        let labels = point_matching_labels(&batch, &t, 0.3).unwrap();
+        let scores: Vec<f64> = (0..p * k * k)
+            .map(|i| ((i * 7) % 5) as f64 * 0.3 - 0.6)
+            .collect();
+        let leaf = tensor(&scores, [p, k, k]);
+        let valid = |knn: &[u32], n: usize| {
+            host_bool(
+                knn.iter().map(|&j| (j as usize) < n).collect(),
+                [p, k],
+                &autodiff_device(),
+            )
+        };
+        let q = optimal_transport(
+            leaf.clone(),
+            valid(batch.ref_knn, 4),
+            valid(batch.src_knn, 3),
+            1.0,
+            20,
+        );
+        let q_values = read(q.clone());
+        let count = labels.iter().filter(|&&l| l).count() as f64;
+        let want = -q_values
+            .iter()
+            .zip(&labels)
+            .filter(|(_, l)| **l)
+            .map(|(v, _)| v)
+            .sum::<f64>()
+            / count;
+        let loss = point_matching_loss(q, &labels).unwrap();
+        assert!((read(loss.clone())[0] - want).abs() < 1e-5 * want.abs().max(1.0));
+        let g = read(leaf.grad(&loss.backward()).unwrap());
+        assert!(g.iter().all(|v| v.is_finite()));
+        // The gt cell (ref 0, src 0) of pair 0 is pulled up.
+        assert!(g[0] < 0.0, "{g:?}");
     }
 
     /// Point2Skeleton's loss straight from spec §5, in f64.
