@@ -15,6 +15,7 @@ use speal_exporter::export::{self, ExportOptions};
 use speal_exporter::import::BaseConfig;
 use speal_exporter::info;
 
+mod eval;
 mod register;
 
 #[derive(Parser)]
@@ -30,8 +31,8 @@ enum Command {
     Info(InfoArgs),
     /// Register SRC to REF: print the 4×4 transform mapping SRC into REF's frame.
     Register(RegisterArgs),
-    /// Evaluate a model on a benchmark (arrives with the registration issue).
-    Eval(Rest),
+    /// Evaluate a model on a dataset with the core engine: RRE, RTE, RR, IR, inliers, time.
+    Eval(EvalArgs),
     /// Convert a checkpoint (.pth, .pth.tar, .safetensors) into a model blob.
     Export(ExportArgs),
     /// Train a model (arrives with the trainer).
@@ -95,6 +96,35 @@ struct RegisterArgs {
 }
 
 #[derive(Args)]
+#[command(
+    after_help = "Datasets: a speal-dataset/1 folder (manifest.json), the KITTI odometry layout \
+(sequences/NN/velodyne, poses/; the test split, scans voxel-downsampled to 0.3 m) or 3DMatch \
+fragments with benchmarks/<name>/<scene>/gt.log. A pair that cannot be read or registered keeps \
+its row with the error and counts as a failure. Exit codes: 0 the run finished, 1 the model or \
+dataset could not be opened or the report not written, 2 usage error."
+)]
+struct EvalArgs {
+    /// Model blob.
+    #[arg(long, value_name = "M.speal")]
+    model: PathBuf,
+    /// Dataset folder.
+    #[arg(long, value_name = "DIR")]
+    dataset: PathBuf,
+    /// Write the report (summary and one row per pair) as JSON.
+    #[arg(long, value_name = "OUT")]
+    json: Option<PathBuf>,
+    /// Evaluate only the first N pairs.
+    #[arg(long, value_name = "N")]
+    limit: Option<usize>,
+    /// Rotation error threshold of a success, degrees (default: the dataset's).
+    #[arg(long, value_name = "DEG")]
+    rre: Option<f64>,
+    /// Translation error threshold of a success, metres (default: the dataset's).
+    #[arg(long, value_name = "M")]
+    rte: Option<f64>,
+}
+
+#[derive(Args)]
 #[command(group(ArgGroup::new("base").required(true).args(["preset", "config"])))]
 struct ExportArgs {
     /// Checkpoint: PyTorch (.pth, .pth.tar; a state dict or {'model': state_dict, ...}) or
@@ -145,7 +175,7 @@ fn main() -> ExitCode {
     match cli.command {
         Command::Info(a) => run_info(a),
         Command::Register(a) => run_register(a),
-        Command::Eval(_) => not_yet("eval", "the registration issue (end-to-end register)"),
+        Command::Eval(a) => run_eval(a),
         Command::Export(a) => run_export(a),
         Command::Train(_) => not_yet("train", "the trainer"),
         Command::Synth(_) => not_yet("synth", "the trainer"),
@@ -155,6 +185,24 @@ fn main() -> ExitCode {
 fn not_yet(cmd: &str, issue: &str) -> ExitCode {
     eprintln!("speal {cmd}: not yet implemented (arrives with {issue})");
     ExitCode::from(EXIT_NOT_IMPLEMENTED)
+}
+
+fn run_eval(a: EvalArgs) -> ExitCode {
+    let req = eval::Request {
+        model: &a.model,
+        dataset: &a.dataset,
+        json: a.json.as_deref(),
+        limit: a.limit,
+        rre_deg: a.rre,
+        rte_m: a.rte,
+    };
+    match eval::run(&req) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(eval::Failure(msg)) => {
+            eprintln!("speal eval: {msg}");
+            ExitCode::from(EXIT_FAILURE)
+        }
+    }
 }
 
 fn run_register(a: RegisterArgs) -> ExitCode {

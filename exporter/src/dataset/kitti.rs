@@ -409,3 +409,79 @@ mod tests {
         assert!(e.contains("line 1"), "{e}");
     }
 }
+
+#[cfg(test)]
+mod load_tests {
+    use super::tests_support::*;
+    use crate::dataset::{Dataset, OpenOptions, Source, Split, voxel_downsample};
+
+    #[test]
+    fn scans_are_voxel_downsampled_on_load() {
+        let dir = tempfile::tempdir().unwrap();
+        let frames = 12;
+        sequence_with_scans(dir.path(), 0, frames);
+        let opts = OpenOptions {
+            split: Split::Train,
+            ..OpenOptions::default()
+        };
+        let ds = Dataset::open_with(dir.path(), &opts).unwrap();
+        assert_eq!(ds.setting.as_deref(), Some("kitti"));
+        assert_eq!(
+            ds.source,
+            Source::Kitti {
+                split: Split::Train,
+                voxel: 0.3
+            }
+        );
+        assert!(!ds.is_empty());
+        let pair = ds.load(0).unwrap();
+        let raw = crate::cloud::read_cloud(&dir.path().join(&ds.pairs[0].ref_path))
+            .unwrap()
+            .points;
+        assert_eq!(raw.len(), SCAN_POINTS);
+        assert_eq!(pair.ref_points, voxel_downsample(&raw, 0.3));
+        assert!(pair.ref_points.len() < raw.len() / 2);
+        // The test split has no sequence here.
+        let e = Dataset::open(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("08, 09, 10"), "{e}");
+    }
+}
+
+#[cfg(test)]
+mod tests_support {
+    use std::path::Path;
+
+    use crate::geometry::axis_angle;
+
+    /// Points per fake scan.
+    pub const SCAN_POINTS: usize = 4000;
+
+    /// A sequence of `frames` frames 1.5 m apart along x, each with a raw `.bin` scan of
+    /// uniform points in a 4 × 4 × 1 m box.
+    pub fn sequence_with_scans(dir: &Path, seq: u32, frames: usize) {
+        let sd = dir.join("sequences").join(format!("{seq:02}"));
+        std::fs::create_dir_all(sd.join("velodyne")).unwrap();
+        std::fs::create_dir_all(dir.join("poses")).unwrap();
+        let mut poses = String::new();
+        for k in 0..frames {
+            let p = axis_angle([0.0, 1.0, 0.0], 0.0, [1.5 * k as f64, 0.0, 0.0]);
+            let row: Vec<String> = p[..3].iter().flatten().map(|v| format!("{v:e}")).collect();
+            poses.push_str(&(row.join(" ") + "\n"));
+            let mut r = crate::blob::SplitMix64(k as u64);
+            let mut bytes = Vec::new();
+            for _ in 0..SCAN_POINTS {
+                for v in [
+                    r.next_f32() * 2.0,
+                    r.next_f32() * 2.0,
+                    r.next_f32() * 0.5,
+                    0.5,
+                ] {
+                    bytes.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            std::fs::write(sd.join("velodyne").join(format!("{k:06}.bin")), bytes).unwrap();
+        }
+        std::fs::write(dir.join("poses").join(format!("{seq:02}.txt")), poses).unwrap();
+        std::fs::write(sd.join("calib.txt"), "Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n").unwrap();
+    }
+}
