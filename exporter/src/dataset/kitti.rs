@@ -192,11 +192,21 @@ fn entry(seq: u32, reference: usize, src: usize, transform: Matrix4) -> PairEntr
     }
 }
 
-/// Reads a pair list (module docs) of `split`: `(seq, frame0, frame1, transform)`.
-pub fn read_pair_list(
-    path: &Path,
-    split: Split,
-) -> Result<Vec<(u32, usize, usize, Option<Matrix4>)>, DatasetError> {
+/// One line of a pair list.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ListedPair {
+    /// Sequence.
+    pub seq: u32,
+    /// Reference frame (FRAME0).
+    pub frame0: usize,
+    /// Source frame (FRAME1).
+    pub frame1: usize,
+    /// The transform of the line, if it has one.
+    pub transform: Option<Matrix4>,
+}
+
+/// Reads a pair list (module docs) of `split`.
+pub fn read_pair_list(path: &Path, split: Split) -> Result<Vec<ListedPair>, DatasetError> {
     let text =
         std::fs::read_to_string(path).map_err(|e| layout(path, format!("cannot read: {e}")))?;
     let mut out = Vec::new();
@@ -229,7 +239,12 @@ pub fn read_pair_list(
         {
             return Err(bad("the transform is not rigid"));
         }
-        out.push((seq, f0, f1, t));
+        out.push(ListedPair {
+            seq,
+            frame0: f0,
+            frame1: f1,
+            transform: t,
+        });
     }
     Ok(out)
 }
@@ -259,7 +274,13 @@ pub fn pairs(dir: &Path, split: Split) -> Result<Vec<PairEntry>, DatasetError> {
     let mut out = Vec::new();
     if list.is_file() {
         let mut cache: Option<(u32, Vec<Matrix4>)> = None;
-        for (seq, f0, f1, t) in read_pair_list(&list, split)? {
+        for ListedPair {
+            seq,
+            frame0: f0,
+            frame1: f1,
+            transform: t,
+        } in read_pair_list(&list, split)?
+        {
             if !present.contains(&seq) {
                 continue;
             }

@@ -28,8 +28,8 @@ pub fn voxel_downsample(points: &[Point], voxel: f32) -> Vec<Point> {
     }
     let mut origin = [f64::INFINITY; 3];
     for p in &finite {
-        for a in 0..3 {
-            origin[a] = origin[a].min(p[a]);
+        for (o, c) in origin.iter_mut().zip(p) {
+            *o = o.min(*c);
         }
     }
     let origin = origin.map(|m| m - v / 2.0);
@@ -40,8 +40,8 @@ pub fn voxel_downsample(points: &[Point], voxel: f32) -> Vec<Point> {
         let e = cells
             .entry([idx[2], idx[1], idx[0]])
             .or_insert(([0.0; 3], 0));
-        for a in 0..3 {
-            e.0[a] += p[a];
+        for (sum, c) in e.0.iter_mut().zip(p) {
+            *sum += c;
         }
         e.1 += 1;
     }
