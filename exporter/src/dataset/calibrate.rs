@@ -15,7 +15,11 @@ use speal_core::ModelConfig;
 use speal_core::input::Point;
 use speal_core::workspace::{Capacity, Carver};
 
-use super::Pair;
+use super::augment::{Augmentation, point_limit};
+use super::{Dataset, Pair};
+
+/// The seed of the official calibration runs (facts §1.7).
+pub const SEED: u64 = 7351;
 
 /// Fraction of the neighbour counts a limit keeps.
 pub const KEEP_RATIO: f64 = 0.8;
@@ -169,6 +173,30 @@ pub fn calibrate<E: std::fmt::Display>(
     })
 }
 
+/// [`calibrate`] on the training samples of `dataset` in order: each pair loaded, cut to
+/// `limit` points, then augmented with `augmentation` (facts §1.2, §6.5; `None`: as stored),
+/// from one ChaCha8 generator seeded with `seed` (e.g. [`SEED`]).
+pub fn calibrate_dataset(
+    config: &ModelConfig,
+    dataset: &Dataset,
+    augmentation: Option<&Augmentation>,
+    limit: usize,
+    seed: u64,
+) -> Result<Calibration, CalibrationError> {
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let samples = (0..dataset.len()).map(|i| {
+        dataset.load(i).map(|pair| {
+            let cut = point_limit(&pair, limit, &mut rng);
+            match augmentation {
+                Some(aug) => super::augment::augment(&cut, aug, &mut rng).0,
+                None => cut,
+            }
+        })
+    });
+    calibrate(config, samples)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -259,6 +287,37 @@ mod tests {
             cal.reached_threshold
         );
         assert_eq!(cal.limits, [55, 52, 47, 43, 52]);
+    }
+
+    #[test]
+    fn dataset_calibration_with_and_without_augmentation() {
+        let dir = tempfile::tempdir().unwrap();
+        let bench = super::super::shared_data("bench");
+        for f in ["ref.npy", "src.npy"] {
+            std::fs::copy(bench.join(f), dir.path().join(f)).unwrap();
+        }
+        let mut m = super::super::Manifest::new(Some("kitti"), Default::default());
+        m.pairs.push(super::super::PairEntry {
+            id: "bench".into(),
+            ref_path: "ref.npy".into(),
+            src_path: "src.npy".into(),
+            transform: crate::geometry::IDENTITY,
+            extra: Default::default(),
+        });
+        m.write(dir.path()).unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        let config = Preset::GeoTransformerKitti.config();
+        let plain = calibrate_dataset(&config, &ds, None, usize::MAX, SEED).unwrap();
+        let direct = calibrate(&config, [ds.load(0)]).unwrap();
+        assert_eq!(plain, direct);
+        let aug = Augmentation::KITTI;
+        let a = calibrate_dataset(&config, &ds, Some(&aug), 30_000, SEED).unwrap();
+        let b = calibrate_dataset(&config, &ds, Some(&aug), 30_000, SEED).unwrap();
+        assert_eq!(a, b);
+        eprintln!(
+            "bench calibration, KITTI augmentation, seed {SEED}: {:?}",
+            a.limits
+        );
     }
 
     #[test]
