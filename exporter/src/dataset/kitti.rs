@@ -273,7 +273,7 @@ pub fn pairs(dir: &Path, split: Split) -> Result<Vec<PairEntry>, DatasetError> {
     let list = dir.join("metadata").join(format!("{}.txt", split.name()));
     let mut out = Vec::new();
     if list.is_file() {
-        let mut cache: Option<(u32, Vec<Matrix4>)> = None;
+        let mut poses: std::collections::BTreeMap<u32, Vec<Matrix4>> = Default::default();
         for ListedPair {
             seq,
             frame0: f0,
@@ -287,13 +287,10 @@ pub fn pairs(dir: &Path, split: Split) -> Result<Vec<PairEntry>, DatasetError> {
             let t = match t {
                 Some(t) => t,
                 None => {
-                    if cache.as_ref().is_none_or(|(s, _)| *s != seq) {
-                        cache = Some((seq, scanner_poses(dir, seq)?));
+                    if let std::collections::btree_map::Entry::Vacant(e) = poses.entry(seq) {
+                        e.insert(scanner_poses(dir, seq)?);
                     }
-                    let scanner = &cache
-                        .as_ref()
-                        .map(|c| &c.1)
-                        .ok_or_else(|| layout(&list, "poses"))?;
+                    let scanner = &poses[&seq];
                     if f0.max(f1) >= scanner.len() {
                         return Err(layout(
                             &list,
