@@ -9,3 +9,4 @@ pub mod export;
 pub mod geometry;
 pub mod import;
 pub mod info;
+pub mod synth;
