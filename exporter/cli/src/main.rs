@@ -16,6 +16,7 @@ use speal_exporter::import::BaseConfig;
 use speal_exporter::info;
 
 mod register;
+mod synth;
 
 #[derive(Parser)]
 #[command(name = "speal", version, about = "SPEAL point cloud registration")]
@@ -36,8 +37,8 @@ enum Command {
     Export(ExportArgs),
     /// Train a model (arrives with the trainer).
     Train(Rest),
-    /// Generate synthetic data (arrives with the trainer).
-    Synth(Rest),
+    /// Generate a synthetic dataset (kitti, kitti-cs, forest) in the speal-dataset/1 format.
+    Synth(synth::SynthArgs),
 }
 
 #[derive(Args)]
@@ -148,7 +149,13 @@ fn main() -> ExitCode {
         Command::Eval(_) => not_yet("eval", "the registration issue (end-to-end register)"),
         Command::Export(a) => run_export(a),
         Command::Train(_) => not_yet("train", "the trainer"),
-        Command::Synth(_) => not_yet("synth", "the trainer"),
+        Command::Synth(a) => match synth::run(&a) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(msg) => {
+                eprintln!("speal synth: {msg}");
+                ExitCode::from(EXIT_FAILURE)
+            }
+        },
     }
 }
 

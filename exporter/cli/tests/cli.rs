@@ -98,7 +98,7 @@ fn info_on_a_corrupted_blob_fails_with_the_reason() {
 
 #[test]
 fn later_subcommands_refuse_clearly() {
-    for cmd in ["register", "eval", "train", "synth"] {
+    for cmd in ["register", "eval", "train"] {
         let out = speal().args([cmd, "a", "b"]).output().unwrap();
         assert_eq!(out.status.code(), Some(3), "{cmd}");
         let err = String::from_utf8(out.stderr).unwrap();

@@ -56,7 +56,14 @@ impl AirborneScanner {
 
     /// Scans the rectangle `[x0, x1] × [y0, y1]` (pulse targets on the ground plane at height
     /// `ground`); the first returns in the world frame.
-    pub fn scan(&self, scene: &Scene, area: [f64; 4], ground: f64, rng: &mut impl Rng, key: u64) -> Vec<[f64; 3]> {
+    pub fn scan(
+        &self,
+        scene: &Scene,
+        area: [f64; 4],
+        ground: f64,
+        rng: &mut impl Rng,
+        key: u64,
+    ) -> Vec<[f64; 3]> {
         let [x0, x1, y0, y1] = area;
         let n = ((x1 - x0) * (y1 - y0) * self.pulse_density).round() as usize;
         let reach = self.altitude * self.max_scan_deg.to_radians().tan();
@@ -70,13 +77,19 @@ impl AirborneScanner {
             let last = ((tx + reach - line_offset) / self.line_spacing).floor();
             let pick: f64 = rng.random();
             let line = if last >= first {
-                (first + (pick * (last - first + 1.0)).floor().min(last - first)) * self.line_spacing + line_offset
+                (first + (pick * (last - first + 1.0)).floor().min(last - first))
+                    * self.line_spacing
+                    + line_offset
             } else {
                 tx
             };
             let tilt = rng.random_range(-1.0..=1.0) * self.max_tilt_deg.to_radians();
             let noise = gaussian(rng) * self.range_sigma;
-            let sensor = V3::new(line, ty - self.altitude * tilt.tan(), ground + self.altitude);
+            let sensor = V3::new(
+                line,
+                ty - self.altitude * tilt.tan(),
+                ground + self.altitude,
+            );
             let dir = (V3::new(tx, ty, ground) - sensor).normalize();
             if let Some(t) = scene.cast(&sensor, &dir, 3.0 * self.altitude, mix64(key ^ k as u64)) {
                 out.push((sensor + dir * (t + noise)).into());

@@ -36,12 +36,20 @@ impl Plot {
                 let wl = rng.random_range(80.0..300.0);
                 let dir = rng.random_range(0.0..std::f64::consts::TAU);
                 let k = std::f64::consts::TAU / wl;
-                (k * dir.cos(), k * dir.sin(), rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(1.0..6.0))
+                (
+                    k * dir.cos(),
+                    k * dir.sin(),
+                    rng.random_range(0.0..std::f64::consts::TAU),
+                    rng.random_range(1.0..6.0),
+                )
             })
             .collect();
         let n = (2.0 * half) as usize + 1;
         let terrain = Heightfield::from_fn(-half, -half, 1.0, n, n, |x, y| {
-            waves.iter().map(|&(kx, ky, ph, a)| a * (kx * x + ky * y + ph).sin()).sum()
+            waves
+                .iter()
+                .map(|&(kx, ky, ph, a)| a * (kx * x + ky * y + ph).sin())
+                .sum()
         });
         let conifer_share = rng.random_range(0.1..0.9);
         let stems_per_ha = rng.random_range(250.0..600.0);
@@ -82,7 +90,11 @@ impl Plot {
                 ),
             ));
         }
-        Plot { terrain, parts, half }
+        Plot {
+            terrain,
+            parts,
+            half,
+        }
     }
 
     /// The ground height at `(x, y)`.
@@ -97,7 +109,10 @@ impl Plot {
             .iter()
             .filter_map(|&(part, prim)| match part {
                 Part::Leaves if !leaf_on => None,
-                Part::Undergrowth if !leaf_on => Some(Prim { opacity: prim.opacity * 0.4, ..prim }),
+                Part::Undergrowth if !leaf_on => Some(Prim {
+                    opacity: prim.opacity * 0.4,
+                    ..prim
+                }),
                 _ => Some(prim),
             })
             .collect();

@@ -51,7 +51,13 @@ impl SpinningLidar {
     }
 
     /// One revolution from `pose` (sensor → world); the returns in the sensor frame.
-    pub fn scan(&self, scene: &Scene, pose: &Isometry3<f64>, rng: &mut impl Rng, key: u64) -> Vec<[f64; 3]> {
+    pub fn scan(
+        &self,
+        scene: &Scene,
+        pose: &Isometry3<f64>,
+        rng: &mut impl Rng,
+        key: u64,
+    ) -> Vec<[f64; 3]> {
         let mut out = Vec::with_capacity(self.columns * self.elevations_deg.len());
         let origin = pose.translation.vector;
         let start: f64 = rng.random_range(0.0..std::f64::consts::TAU);

@@ -223,13 +223,16 @@ pub fn generate_pair(setting: Setting, seed: u64) -> Pair {
         .map(|&p| crate::geometry::apply_f32(&to_ref, p))
         .collect();
     let overlap = voxel::fraction_within(&moved, &pair.reference, OVERLAP_RADIUS);
-    pair.extra.insert("point_overlap".into(), json!(round4(overlap)));
+    pair.extra
+        .insert("point_overlap".into(), json!(round4(overlap)));
     if setting != Setting::Forest {
         pair.extra.insert("overlap".into(), json!(round4(overlap)));
     }
     pair.extra.insert("scene_seed".into(), json!(seed));
-    pair.extra.insert("ref_points".into(), json!(pair.reference.len()));
-    pair.extra.insert("src_points".into(), json!(pair.source.len()));
+    pair.extra
+        .insert("ref_points".into(), json!(pair.reference.len()));
+    pair.extra
+        .insert("src_points".into(), json!(pair.source.len()));
     pair
 }
 
@@ -256,7 +259,12 @@ fn road_pair(setting: Setting, rng: &mut ChaCha8Rng, seed: u64) -> Pair {
         let rb = lidar.scan(&road.scene, &b, rng, seed ^ 2);
         extra.insert("ref_sensor".into(), json!("lidar-hdl64e"));
         extra.insert("src_sensor".into(), json!("lidar-hdl64e"));
-        (a, b, voxel::downsample(&ra, VOXEL), voxel::downsample(&rb, VOXEL))
+        (
+            a,
+            b,
+            voxel::downsample(&ra, VOXEL),
+            voxel::downsample(&rb, VOXEL),
+        )
     } else {
         let d = rng.random_range(KITTI_CS_DISTANCE.0..=KITTI_CS_DISTANCE.1);
         let x_b = road.advance(x_a, d);
@@ -269,7 +277,12 @@ fn road_pair(setting: Setting, rng: &mut ChaCha8Rng, seed: u64) -> Pair {
         extra.insert("ref_sensor".into(), json!("lidar-hdl64e"));
         extra.insert("src_sensor".into(), json!("stereo"));
         extra.insert("src_scale".into(), json!(round4(scale)));
-        (a, b, voxel::downsample(&ra, VOXEL), voxel::downsample(&rb, VOXEL))
+        (
+            a,
+            b,
+            voxel::downsample(&ra, VOXEL),
+            voxel::downsample(&rb, VOXEL),
+        )
     };
     let distance = (ref_pose.translation.vector - src_pose.translation.vector).norm();
     extra.insert("distance_m".into(), json!(round4(distance)));
@@ -287,30 +300,56 @@ fn block_offset(rng: &mut impl Rng, o: f64) -> (f64, f64) {
     let oy = o / ox;
     let sx = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
     let sy = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
-    (sx * FOREST_BLOCK * (1.0 - ox), sy * FOREST_BLOCK * (1.0 - oy))
+    (
+        sx * FOREST_BLOCK * (1.0 - ox),
+        sy * FOREST_BLOCK * (1.0 - oy),
+    )
 }
 
 fn forest_pair(rng: &mut ChaCha8Rng, seed: u64) -> Pair {
     let target = rng.random_range(FOREST_OVERLAP.0..=FOREST_OVERLAP.1);
     let (dx, dy) = block_offset(rng, target);
     let half_block = FOREST_BLOCK / 2.0;
-    let block_overlap = (FOREST_BLOCK - dx.abs()) * (FOREST_BLOCK - dy.abs()) / (FOREST_BLOCK * FOREST_BLOCK);
+    let block_overlap =
+        (FOREST_BLOCK - dx.abs()) * (FOREST_BLOCK - dy.abs()) / (FOREST_BLOCK * FOREST_BLOCK);
     let plot = forest::Plot::generate(rng, 45.0);
     let (ref_leaf, src_leaf) = (rng.random_bool(0.5), rng.random_bool(0.5));
     let centres = [(-dx / 2.0, -dy / 2.0), (dx / 2.0, dy / 2.0)];
-    let scanners = [airborne::AirborneScanner::als(), airborne::AirborneScanner::uls()];
+    let scanners = [
+        airborne::AirborneScanner::als(),
+        airborne::AirborneScanner::uls(),
+    ];
     let mut clouds = Vec::new();
     let mut poses = Vec::new();
-    for (k, ((cx, cy), (scanner, leaf_on))) in centres.iter().zip(scanners.iter().zip([ref_leaf, src_leaf])).enumerate() {
+    for (k, ((cx, cy), (scanner, leaf_on))) in centres
+        .iter()
+        .zip(scanners.iter().zip([ref_leaf, src_leaf]))
+        .enumerate()
+    {
         let scene = plot.scene(leaf_on);
         let margin = 2.0;
-        let area = [cx - half_block - margin, cx + half_block + margin, cy - half_block - margin, cy + half_block + margin];
-        let raw = scanner.scan(&scene, area, plot.ground(*cx, *cy), rng, seed ^ (k as u64 + 1));
+        let area = [
+            cx - half_block - margin,
+            cx + half_block + margin,
+            cy - half_block - margin,
+            cy + half_block + margin,
+        ];
+        let raw = scanner.scan(
+            &scene,
+            area,
+            plot.ground(*cx, *cy),
+            rng,
+            seed ^ (k as u64 + 1),
+        );
         let block: Vec<[f64; 3]> = raw
             .into_iter()
             .filter(|p| (p[0] - cx).abs() <= half_block && (p[1] - cy).abs() <= half_block)
             .collect();
-        let offset = Translation3::new(cx + sym(rng, 5.0), cy + sym(rng, 5.0), plot.ground(*cx, *cy) + sym(rng, 2.0));
+        let offset = Translation3::new(
+            cx + sym(rng, 5.0),
+            cy + sym(rng, 5.0),
+            plot.ground(*cx, *cy) + sym(rng, 2.0),
+        );
         let rot = UnitQuaternion::from_euler_angles(
             sym(rng, 3.0f64.to_radians()),
             sym(rng, 3.0f64.to_radians()),
@@ -356,7 +395,11 @@ pub fn npy_bytes(points: &[[f32; 3]]) -> std::io::Result<Vec<u8>> {
 
 /// Generates `opts` into `dir` (`manifest.json` and `clouds/`), calling `progress` after
 /// each pair; returns the manifest.
-pub fn write_dataset(opts: &Options, dir: &Path, progress: &(dyn Fn() + Sync)) -> Result<Manifest, SynthError> {
+pub fn write_dataset(
+    opts: &Options,
+    dir: &Path,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Manifest, SynthError> {
     if opts.pairs == 0 {
         return Err(SynthError::NoPairs);
     }
@@ -400,8 +443,12 @@ pub fn write_dataset(opts: &Options, dir: &Path, progress: &(dyn Fn() + Sync)) -
     for e in entries {
         manifest.pairs.push(e?);
     }
-    manifest.extra.insert("generator".into(), json!("speal synth"));
-    manifest.extra.insert("split".into(), json!(opts.split.name()));
+    manifest
+        .extra
+        .insert("generator".into(), json!("speal synth"));
+    manifest
+        .extra
+        .insert("split".into(), json!(opts.split.name()));
     manifest.extra.insert("seed".into(), json!(opts.seed));
     manifest.extra.insert("voxel_size".into(), json!(VOXEL));
     manifest.write(dir)?;

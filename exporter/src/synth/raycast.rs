@@ -84,7 +84,9 @@ impl Shape {
                 let r = Vector2::repeat(radius);
                 (a.xy().inf(&b.xy()) - r, a.xy().sup(&b.xy()) + r)
             }
-            Shape::Ellipsoid { center, radii } => (center.xy() - radii.xy(), center.xy() + radii.xy()),
+            Shape::Ellipsoid { center, radii } => {
+                (center.xy() - radii.xy(), center.xy() + radii.xy())
+            }
         }
     }
 
@@ -138,7 +140,8 @@ impl Shape {
                 if du.abs() > 1e-12 {
                     for s in [0.0, h] {
                         let t = (s - wu) / du;
-                        if t > T_EPS && t < best && (wp + t * dp).norm_squared() <= radius * radius {
+                        if t > T_EPS && t < best && (wp + t * dp).norm_squared() <= radius * radius
+                        {
                             best = t;
                         }
                     }
@@ -191,7 +194,14 @@ pub struct Heightfield {
 
 impl Heightfield {
     /// Samples `f` on `nx × ny` nodes from `(x0, y0)` with spacing `cell`.
-    pub fn from_fn(x0: f64, y0: f64, cell: f64, nx: usize, ny: usize, f: impl Fn(f64, f64) -> f64) -> Self {
+    pub fn from_fn(
+        x0: f64,
+        y0: f64,
+        cell: f64,
+        nx: usize,
+        ny: usize,
+        f: impl Fn(f64, f64) -> f64,
+    ) -> Self {
         let mut h = Vec::with_capacity(nx * ny);
         for j in 0..ny {
             for i in 0..nx {
@@ -231,7 +241,8 @@ impl Heightfield {
         let j = (fy as usize).min(self.ny - 2);
         let (u, v) = (fx - i as f64, fy - j as f64);
         let at = |i: usize, j: usize| self.h[j * self.nx + i];
-        (1.0 - v) * ((1.0 - u) * at(i, j) + u * at(i + 1, j)) + v * ((1.0 - u) * at(i, j + 1) + u * at(i + 1, j + 1))
+        (1.0 - v) * ((1.0 - u) * at(i, j) + u * at(i + 1, j))
+            + v * ((1.0 - u) * at(i, j + 1) + u * at(i + 1, j + 1))
     }
 
     fn inside(&self, x: f64, y: f64) -> bool {
@@ -328,7 +339,8 @@ impl Scene {
         }
         let nx = (((hi.x - lo.x) / cell).ceil() as usize).max(1);
         let ny = (((hi.y - lo.y) / cell).ceil() as usize).max(1);
-        let cell_of = |v: f64, o: f64, n: usize| (((v - o) / cell).floor().max(0.0) as usize).min(n - 1);
+        let cell_of =
+            |v: f64, o: f64, n: usize| (((v - o) / cell).floor().max(0.0) as usize).min(n - 1);
         let mut counts = vec![0u32; nx * ny + 1];
         let ranges: Vec<_> = bounds
             .iter()
@@ -398,10 +410,12 @@ impl Scene {
     fn test_cell(&self, c: usize, o: &V3, d: &V3, key: u64, best: &mut f64) {
         for &k in &self.items[self.starts[c] as usize..self.starts[c + 1] as usize] {
             let p = &self.prims[k as usize];
-            if let Some(t) = p.shape.intersect(o, d) {
-                if t < *best && (p.opacity >= 1.0 || unit(mix64(key ^ mix64(u64::from(k)))) < p.opacity) {
-                    *best = t;
-                }
+            let stops = |t: f64| {
+                t < *best
+                    && (p.opacity >= 1.0 || unit(mix64(key ^ mix64(u64::from(k)))) < p.opacity)
+            };
+            if let Some(t) = p.shape.intersect(o, d).filter(|&t| stops(t)) {
+                *best = t;
             }
         }
     }
@@ -427,8 +441,10 @@ impl Scene {
             return None;
         }
         let p = o + t0 * d;
-        let mut i = (((p.x - self.origin.x) / self.cell).floor().max(0.0) as usize).min(self.nx - 1);
-        let mut j = (((p.y - self.origin.y) / self.cell).floor().max(0.0) as usize).min(self.ny - 1);
+        let mut i =
+            (((p.x - self.origin.x) / self.cell).floor().max(0.0) as usize).min(self.nx - 1);
+        let mut j =
+            (((p.y - self.origin.y) / self.cell).floor().max(0.0) as usize).min(self.ny - 1);
         let step = |di: f64| if di > 0.0 { 1isize } else { -1 };
         let next = |idx: usize, oi: f64, di: f64| -> (f64, f64) {
             if di.abs() < 1e-12 {
@@ -518,10 +534,14 @@ mod tests {
     fn terrain_and_grid_find_the_nearest_surface() {
         let slope = Heightfield::from_fn(-50.0, -50.0, 1.0, 101, 101, |x, _| 0.1 * x);
         // From (0, 0, 2) straight down: the slope is at 0 there.
-        let t = slope.intersect(&V3::new(0.0, 0.0, 2.0), &(-V3::z()), 100.0).unwrap();
+        let t = slope
+            .intersect(&V3::new(0.0, 0.0, 2.0), &(-V3::z()), 100.0)
+            .unwrap();
         assert!((t - 2.0).abs() < 1e-6, "{t}");
         // Horizontal ray along +x at z = 2 meets z = 0.1 x at x = 20.
-        let t = slope.intersect(&V3::new(0.0, 0.0, 2.0), &V3::x(), 100.0).unwrap();
+        let t = slope
+            .intersect(&V3::new(0.0, 0.0, 2.0), &V3::x(), 100.0)
+            .unwrap();
         assert!((t - 20.0).abs() < 1e-4, "{t}");
         let prims: Vec<_> = (0..20)
             .map(|k| {
@@ -539,8 +559,14 @@ mod tests {
         assert!((scene.cast(&back, &(-V3::x()), 100.0, 0).unwrap() - (45.0 - 36.3)).abs() < 1e-9);
         // Downwards at 45° in y: the ground at t = √2.
         let d = V3::new(0.0, 1.0, -1.0).normalize();
-        let t = scene.cast(&V3::new(-10.0, -20.0, 1.0), &d, 100.0, 0).unwrap();
+        let t = scene
+            .cast(&V3::new(-10.0, -20.0, 1.0), &d, 100.0, 0)
+            .unwrap();
         assert!((t - 2f64.sqrt()).abs() < 1e-6, "{t}");
-        assert!(scene.cast(&V3::new(0.0, 0.0, 1.0), &V3::z(), 100.0, 0).is_none());
+        assert!(
+            scene
+                .cast(&V3::new(0.0, 0.0, 1.0), &V3::z(), 100.0, 0)
+                .is_none()
+        );
     }
 }

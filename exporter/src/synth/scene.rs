@@ -45,6 +45,8 @@ const EXTENT_X: (f64, f64) = (-150.0, 170.0);
 const EXTENT_Y: f64 = 150.0;
 /// Half width of the flat road corridor, metres.
 const ROAD_HALF: f64 = 5.0;
+/// The road follows this share of the terrain relief along its centre line.
+const ROAD_GRADE: f64 = 0.35;
 
 #[derive(Debug, Clone)]
 struct Road {
@@ -58,7 +60,8 @@ impl Road {
         self.amp * (std::f64::consts::TAU * x / self.wavelength + self.phase).sin()
     }
     fn dy(&self, x: f64) -> f64 {
-        self.amp * std::f64::consts::TAU / self.wavelength * (std::f64::consts::TAU * x / self.wavelength + self.phase).cos()
+        self.amp * std::f64::consts::TAU / self.wavelength
+            * (std::f64::consts::TAU * x / self.wavelength + self.phase).cos()
     }
     /// Point at `x` shifted by `lateral` metres to the left of the driving direction.
     fn offset(&self, x: f64, lateral: f64) -> (f64, f64, f64) {
@@ -72,13 +75,23 @@ impl Road {
 fn relief<R: Rng>(rng: &mut R, amplitude: f64) -> impl Fn(f64, f64) -> f64 + use<R> {
     let waves: Vec<(f64, f64, f64, f64)> = (0..4)
         .map(|_| {
-            let wl = rng.random_range(60.0..250.0);
+            let wl = rng.random_range(100.0..300.0);
             let dir = rng.random_range(0.0..std::f64::consts::TAU);
             let (s, c) = f64::sin_cos(dir);
-            (c / wl * std::f64::consts::TAU, s / wl * std::f64::consts::TAU, rng.random_range(0.0..std::f64::consts::TAU), amplitude * rng.random_range(0.3..1.0))
+            (
+                c / wl * std::f64::consts::TAU,
+                s / wl * std::f64::consts::TAU,
+                rng.random_range(0.0..std::f64::consts::TAU),
+                amplitude * rng.random_range(0.3..1.0),
+            )
         })
         .collect();
-    move |x, y| waves.iter().map(|&(kx, ky, ph, a)| a * (kx * x + ky * y + ph).sin()).sum()
+    move |x, y| {
+        waves
+            .iter()
+            .map(|&(kx, ky, ph, a)| a * (kx * x + ky * y + ph).sin())
+            .sum()
+    }
 }
 
 fn smoothstep(a: f64, b: f64, x: f64) -> f64 {
@@ -89,7 +102,11 @@ fn smoothstep(a: f64, b: f64, x: f64) -> f64 {
 impl RoadScene {
     /// Generates a scene from `rng`.
     pub fn generate(rng: &mut impl Rng) -> Self {
-        let kind = if rng.random_bool(0.6) { Kind::Street } else { Kind::Rural };
+        let kind = if rng.random_bool(0.6) {
+            Kind::Street
+        } else {
+            Kind::Rural
+        };
         let road = Road {
             amp: rng.random_range(0.0..if kind == Kind::Street { 15.0 } else { 30.0 }),
             wavelength: rng.random_range(180.0..400.0),
@@ -98,7 +115,8 @@ impl RoadScene {
         let raw = relief(rng, if kind == Kind::Street { 1.5 } else { 5.0 });
         let r2 = road.clone();
         let height = move |x: f64, y: f64| {
-            let centre = raw(x, r2.y(x));
+            // The road itself climbs at a third of the relief (cuttings and embankments beside it).
+            let centre = ROAD_GRADE * raw(x, r2.y(x));
             let w = smoothstep(ROAD_HALF, ROAD_HALF + 10.0, (y - r2.y(x)).abs());
             centre + w * (raw(x, y) - centre)
         };
@@ -123,7 +141,8 @@ impl RoadScene {
         let n_far = if kind == Kind::Street { 60 } else { 120 };
         for _ in 0..n_far {
             let x = rng.random_range(EXTENT_X.0..EXTENT_X.1);
-            let lateral = rng.random_range(25.0..EXTENT_Y) * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+            let lateral =
+                rng.random_range(25.0..EXTENT_Y) * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
             let (px, py, _) = road.offset(x, lateral);
             b.tree(rng, px, py);
         }
@@ -142,7 +161,8 @@ impl RoadScene {
         let ds = 0.5;
         let (xa, ya, _) = self.road.offset(x - ds, 0.0);
         let (xb, yb, _) = self.road.offset(x + ds, 0.0);
-        let slope = (self.scene.terrain.height(xb, yb) - self.scene.terrain.height(xa, ya)) / ((xb - xa).hypot(yb - ya));
+        let slope = (self.scene.terrain.height(xb, yb) - self.scene.terrain.height(xa, ya))
+            / ((xb - xa).hypot(yb - ya));
         let z = self.scene.terrain.height(x, y);
         let rot = UnitQuaternion::from_euler_angles(roll, -slope.atan() + pitch, yaw);
         Isometry3::from_parts(Translation3::new(x, y, z), rot)
@@ -218,8 +238,20 @@ impl Builder<'_> {
         let g = self.ground(x, y);
         let len = rng.random_range(3.8..4.9);
         let wid = rng.random_range(1.7..1.95);
-        self.boxed(x, y, g + 0.3, V3::new(len, wid, rng.random_range(0.7..1.0)), yaw);
-        self.boxed(x, y, g + 1.1, V3::new(len * 0.55, wid * 0.9, rng.random_range(0.4..0.6)), yaw);
+        self.boxed(
+            x,
+            y,
+            g + 0.3,
+            V3::new(len, wid, rng.random_range(0.7..1.0)),
+            yaw,
+        );
+        self.boxed(
+            x,
+            y,
+            g + 1.1,
+            V3::new(len * 0.55, wid * 0.9, rng.random_range(0.4..0.6)),
+            yaw,
+        );
     }
 
     fn pole(&mut self, rng: &mut impl Rng, x: f64, y: f64, yaw: f64) {
@@ -259,7 +291,13 @@ impl Builder<'_> {
                 }));
             }
             for z in [0.45, 0.9] {
-                self.boxed(px, py, g + z * height - 0.05, V3::new(length, 0.05, 0.12), yaw);
+                self.boxed(
+                    px,
+                    py,
+                    g + z * height - 0.05,
+                    V3::new(length, 0.05, 0.12),
+                    yaw,
+                );
             }
         } else {
             self.boxed(px, py, g - 0.3, V3::new(length, 0.25, height + 0.3), yaw);
@@ -280,12 +318,25 @@ impl Builder<'_> {
             self.boxed(px, py, g - 1.0, V3::new(bl, depth, h + 1.0), yaw);
             if rng.random_bool(0.5) {
                 // A gable or roof structure.
-                self.boxed(px, py, g + h, V3::new(bl * 0.8, depth * 0.5, rng.random_range(1.0..3.0)), yaw);
+                self.boxed(
+                    px,
+                    py,
+                    g + h,
+                    V3::new(bl * 0.8, depth * 0.5, rng.random_range(1.0..3.0)),
+                    yaw,
+                );
             }
         }
         if rng.random_bool(0.5) {
             let fence = rng.random_bool(0.4);
-            self.wall(road, x, side * rng.random_range(6.0..7.5), len, rng.random_range(0.8..2.2), fence);
+            self.wall(
+                road,
+                x,
+                side * rng.random_range(6.0..7.5),
+                len,
+                rng.random_range(0.8..2.2),
+                fence,
+            );
         }
         let mut at = x + rng.random_range(0.0..4.0);
         while at < x + len - 4.0 {
@@ -301,7 +352,10 @@ impl Builder<'_> {
             self.pole(rng, px, py, yaw - side * std::f64::consts::FRAC_PI_2);
         }
         for _ in 0..rng.random_range(0..3) {
-            let (px, py, _) = road.offset(x + rng.random_range(0.0..len), side * rng.random_range(6.0..12.0));
+            let (px, py, _) = road.offset(
+                x + rng.random_range(0.0..len),
+                side * rng.random_range(6.0..12.0),
+            );
             if rng.random_bool(0.6) {
                 self.tree(rng, px, py);
             } else {
@@ -316,7 +370,14 @@ impl Builder<'_> {
     fn rural_lot(&mut self, rng: &mut impl Rng, road: &Road, x: f64, side: f64) -> f64 {
         let len = rng.random_range(20.0..50.0);
         if rng.random_bool(0.5) {
-            self.wall(road, x, side * rng.random_range(6.0..9.0), len, rng.random_range(1.0..1.5), true);
+            self.wall(
+                road,
+                x,
+                side * rng.random_range(6.0..9.0),
+                len,
+                rng.random_range(1.0..1.5),
+                true,
+            );
         }
         if rng.random_bool(0.6) {
             let lateral = side * rng.random_range(7.0..12.0);
@@ -328,13 +389,20 @@ impl Builder<'_> {
             }
         }
         for _ in 0..rng.random_range(0..4) {
-            let (px, py, _) = road.offset(x + rng.random_range(0.0..len), side * rng.random_range(6.0..30.0));
+            let (px, py, _) = road.offset(
+                x + rng.random_range(0.0..len),
+                side * rng.random_range(6.0..30.0),
+            );
             self.bush(rng, px, py);
         }
         if rng.random_bool(0.15) {
             let (px, py, yaw) = road.offset(x + len / 2.0, side * rng.random_range(15.0..40.0));
             let g = self.ground(px, py);
-            let size = V3::new(rng.random_range(8.0..25.0), rng.random_range(6.0..15.0), rng.random_range(4.0..9.0) + 2.0);
+            let size = V3::new(
+                rng.random_range(8.0..25.0),
+                rng.random_range(6.0..15.0),
+                rng.random_range(4.0..9.0) + 2.0,
+            );
             self.boxed(px, py, g - 2.0, size, yaw + rng.random_range(-0.3..0.3));
         }
         if rng.random_bool(0.2) {

@@ -69,7 +69,13 @@ impl StereoCamera {
 
     /// The reconstruction from `pose` (camera body frame → world; x forward, y left, z up);
     /// the points in the camera body frame, and the scale factor that was applied.
-    pub fn reconstruct(&self, scene: &Scene, pose: &Isometry3<f64>, rng: &mut impl Rng, key: u64) -> (Vec<[f64; 3]>, f64) {
+    pub fn reconstruct(
+        &self,
+        scene: &Scene,
+        pose: &Isometry3<f64>,
+        rng: &mut impl Rng,
+        key: u64,
+    ) -> (Vec<[f64; 3]>, f64) {
         let (cols, rows) = (self.width / self.stride, self.height / self.stride);
         let (cx, cy) = (self.width as f64 / 2.0, self.height as f64 / 2.0);
         let origin = pose.translation.vector;
@@ -86,7 +92,9 @@ impl StereoCamera {
                 let n = local.norm();
                 let dir = pose.rotation * (local / n);
                 let t_max = self.max_depth * 1.2 * n;
-                if let Some(t) = scene.cast(&origin, &dir, t_max, mix64(key ^ (v * cols + u) as u64)) {
+                if let Some(t) =
+                    scene.cast(&origin, &dir, t_max, mix64(key ^ (v * cols + u) as u64))
+                {
                     depth[v * cols + u] = t / n;
                 }
             }
@@ -95,15 +103,24 @@ impl StereoCamera {
         for v in 0..rows {
             for u in 0..cols {
                 let z = depth[v * cols + u];
-                let right = if u + 1 < cols { depth[v * cols + u + 1] } else { 0.0 };
-                let below = if v + 1 < rows { depth[(v + 1) * cols + u] } else { 0.0 };
+                let right = if u + 1 < cols {
+                    depth[v * cols + u + 1]
+                } else {
+                    0.0
+                };
+                let below = if v + 1 < rows {
+                    depth[(v + 1) * cols + u]
+                } else {
+                    0.0
+                };
                 let draw: f64 = rng.random();
                 let mix: f64 = rng.random();
                 if z <= 0.0 {
                     continue;
                 }
                 for nb in [right, below] {
-                    if nb > 0.0 && (nb - z).abs() > self.edge_jump * z.min(nb) && draw < self.bleed {
+                    if nb > 0.0 && (nb - z).abs() > self.edge_jump * z.min(nb) && draw < self.bleed
+                    {
                         out_depth[v * cols + u] = z + mix * (nb - z);
                         break;
                     }

@@ -71,7 +71,8 @@ fn aligned(setting: Setting, pair: &Pair, t: &Matrix4) -> f64 {
 
 /// [`aligned`] and the number of query points.
 fn aligned_count(setting: Setting, pair: &Pair, t: &Matrix4) -> (f64, usize) {
-    let f = |q: &[[f32; 3]], target: &[[f32; 3]], r| (voxel::fraction_within(q, target, r), q.len());
+    let f =
+        |q: &[[f32; 3]], target: &[[f32; 3]], r| (voxel::fraction_within(q, target, r), q.len());
     match setting {
         Setting::Kitti => f(
             &moved(&above_ground(&pair.source), t),
@@ -85,7 +86,8 @@ fn aligned_count(setting: Setting, pair: &Pair, t: &Matrix4) -> (f64, usize) {
                 .filter(|&q| in_frustum(&geometry::apply_f32(&inv, q), 20.0))
                 .collect();
             let scale = pair.extra["src_scale"].as_f64().unwrap() as f32;
-            let unscaled: Vec<[f32; 3]> = pair.source.iter().map(|p| p.map(|v| v / scale)).collect();
+            let unscaled: Vec<[f32; 3]> =
+                pair.source.iter().map(|p| p.map(|v| v / scale)).collect();
             f(&query, &moved(&unscaled, t), 0.25)
         }
         Setting::Forest => {
@@ -117,7 +119,10 @@ fn plane_fit(points: &[[f64; 3]]) -> (f64, V3) {
     }) / n;
     let eig = SymmetricEigen::new(cov);
     let k = eig.eigenvalues.imin();
-    (eig.eigenvalues[k].max(0.0).sqrt(), eig.eigenvectors.column(k).into_owned())
+    (
+        eig.eigenvalues[k].max(0.0).sqrt(),
+        eig.eigenvectors.column(k).into_owned(),
+    )
 }
 
 use raycast::V3;
@@ -130,11 +135,17 @@ fn splits_never_share_a_scene() {
             let mut set = BTreeSet::new();
             for seed in 0..4 {
                 for i in 0..500 {
-                    assert!(set.insert(scene_seed(setting, split, seed, i)), "repeated seed");
+                    assert!(
+                        set.insert(scene_seed(setting, split, seed, i)),
+                        "repeated seed"
+                    );
                 }
             }
             for other in &seen {
-                assert!(set.is_disjoint(other), "{setting:?} {split:?} shares a scene");
+                assert!(
+                    set.is_disjoint(other),
+                    "{setting:?} {split:?} shares a scene"
+                );
             }
             seen.push(set);
         }
@@ -153,7 +164,10 @@ fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
             .collect();
         names.sort();
         for p in names {
-            out.push((p.strip_prefix(dir).unwrap().display().to_string(), std::fs::read(&p).unwrap()));
+            out.push((
+                p.strip_prefix(dir).unwrap().display().to_string(),
+                std::fs::read(&p).unwrap(),
+            ));
         }
     }
     out
@@ -167,11 +181,23 @@ fn same_arguments_same_bytes_for_any_thread_count() {
         pairs: 2,
         seed: 3,
     };
-    let (a, b, c) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-    one.install(|| write_dataset(&opts, a.path(), &|| {})).unwrap();
-    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
-    two.install(|| write_dataset(&opts, b.path(), &|| {})).unwrap();
+    let (a, b, c) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    one.install(|| write_dataset(&opts, a.path(), &|| {}))
+        .unwrap();
+    let two = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    two.install(|| write_dataset(&opts, b.path(), &|| {}))
+        .unwrap();
     let (fa, fb) = (files(a.path()), files(b.path()));
     assert_eq!(fa.len(), 5, "manifest and four clouds");
     assert!(fa == fb, "same arguments gave different files");
@@ -192,26 +218,48 @@ fn same_arguments_same_bytes_for_any_thread_count() {
 #[test]
 fn counts_and_densities_in_documented_ranges() {
     for p in pairs(Setting::Kitti) {
-        assert!(LIDAR_POINTS.contains(&p.reference.len()), "{}", p.reference.len());
+        assert!(
+            LIDAR_POINTS.contains(&p.reference.len()),
+            "{}",
+            p.reference.len()
+        );
         assert!(LIDAR_POINTS.contains(&p.source.len()), "{}", p.source.len());
         let d = p.extra["distance_m"].as_f64().unwrap();
-        assert!((KITTI_DISTANCE.0 - 0.5..=KITTI_DISTANCE.1 + 0.5).contains(&d), "{d}");
+        assert!(
+            (KITTI_DISTANCE.0 - 0.5..=KITTI_DISTANCE.1 + 0.5).contains(&d),
+            "{d}"
+        );
         assert!((d - geometry::rte_m(&p.transform, &IDENTITY)).abs() < 1e-3);
     }
     for p in pairs(Setting::KittiCs) {
-        assert!(LIDAR_POINTS.contains(&p.reference.len()), "{}", p.reference.len());
-        assert!(STEREO_POINTS.contains(&p.source.len()), "{}", p.source.len());
+        assert!(
+            LIDAR_POINTS.contains(&p.reference.len()),
+            "{}",
+            p.reference.len()
+        );
+        assert!(
+            STEREO_POINTS.contains(&p.source.len()),
+            "{}",
+            p.source.len()
+        );
         // Points per volume inside the camera's near frustum (3–20 m).
         let inv = geometry::inverse(&p.transform);
         let stereo = p.source.iter().filter(|q| in_frustum(q, 20.0)).count();
-        let lidar = moved(&p.reference, &inv).iter().filter(|q| in_frustum(q, 20.0)).count();
+        let lidar = moved(&p.reference, &inv)
+            .iter()
+            .filter(|q| in_frustum(q, 20.0))
+            .count();
         let ratio = stereo as f64 / lidar as f64;
         assert!(CS_DENSITY.contains(&ratio), "stereo/LiDAR density {ratio}");
         let scale = p.extra["src_scale"].as_f64().unwrap();
         assert!((0.95..=1.05).contains(&scale));
     }
     for p in pairs(Setting::Forest) {
-        assert!(ALS_POINTS.contains(&p.reference.len()), "{}", p.reference.len());
+        assert!(
+            ALS_POINTS.contains(&p.reference.len()),
+            "{}",
+            p.reference.len()
+        );
         assert!(ULS_POINTS.contains(&p.source.len()), "{}", p.source.len());
         // Both blocks cover 30 m × 30 m: the count ratio is the density ratio.
         let ratio = p.source.len() as f64 / p.reference.len() as f64;
@@ -234,7 +282,10 @@ fn forest_blocks_overlap_as_drawn() {
             .filter(|&(x, y)| inside(x, dx) && inside(y, dy))
             .count();
         let measured = cells as f64 / 90_000.0;
-        assert!((measured - o).abs() < 0.01, "drawn {o}, measured {measured}");
+        assert!(
+            (measured - o).abs() < 0.01,
+            "drawn {o}, measured {measured}"
+        );
     }
 }
 
@@ -253,18 +304,28 @@ fn transforms_align_every_setting() {
                 Setting::Forest => 0.1 * p.extra["overlap"].as_f64().unwrap(),
                 _ => 0.2,
             };
-            assert!(gt - id >= margin, "{setting:?}: {gt} at the truth, {id} at identity, {:?}", p.extra);
+            assert!(
+                gt - id >= margin,
+                "{setting:?}: {gt} at the truth, {id} at identity, {:?}",
+                p.extra
+            );
             let mut worse = 0.0;
             for (yaw, shift) in [(2.0, 0.0), (-2.0, 0.0), (0.0, 1.0), (0.0, -1.0)] {
                 let off = aligned(setting, p, &perturbed(&p.transform, yaw, shift));
-                assert!(gt >= off, "{setting:?}: {gt} at the truth, {off} {yaw}° / {shift} m off");
+                assert!(
+                    gt >= off,
+                    "{setting:?}: {gt} at the truth, {off} {yaw}° / {shift} m off"
+                );
                 worse += off / 4.0;
             }
             // A strict optimum needs structure to pin it: a few hundred query points (a rural
             // kitti-cs frustum may hold open field only, which every shift along it fits).
             if aligned_count(setting, p, &p.transform).1 >= 200 {
                 strict += 1;
-                assert!(gt > 1.1 * worse, "{setting:?}: {gt} at the truth, {worse} 2° or 1 m off");
+                assert!(
+                    gt > 1.1 * worse,
+                    "{setting:?}: {gt} at the truth, {worse} 2° or 1 m off"
+                );
             }
         }
         assert!(strict > 0, "{setting:?}: no pair with structure to test");
@@ -292,20 +353,37 @@ fn lidar_noise_matches_the_data_sheet() {
     let points = lidar.scan(&wall_scene(15.0), &pose, &mut rng, 0);
     let norm = |p: &[f64; 3]| V3::from(*p).norm();
     // Wall face at x = 15 (sensor frame); ground at z = −1.73 within 5–10 m.
-    let wall: Vec<_> = points.iter().filter(|p| p[0] > 13.0 && p[2] > -1.0 && p[1].abs() < 10.0).copied().collect();
+    let wall: Vec<_> = points
+        .iter()
+        .filter(|p| p[0] > 13.0 && p[2] > -1.0 && p[1].abs() < 10.0)
+        .copied()
+        .collect();
     let ground: Vec<_> = points
         .iter()
         .filter(|p| p[2] < -1.0 && (5.0..10.0).contains(&norm(p)))
         .copied()
         .collect();
-    assert!(wall.len() > 1000 && ground.len() > 1000, "{} {}", wall.len(), ground.len());
+    assert!(
+        wall.len() > 1000 && ground.len() > 1000,
+        "{} {}",
+        wall.len(),
+        ground.len()
+    );
     for (patch, axis) in [(&wall, 0), (&ground, 2)] {
         let (residual, normal) = plane_fit(patch);
         assert!(normal[axis].abs() > 0.999, "{normal:?}");
         // Range noise projected on the plane's normal.
-        let rms_cos = (patch.iter().map(|p| (p[axis] / norm(p)).powi(2)).sum::<f64>() / patch.len() as f64).sqrt();
+        let rms_cos = (patch
+            .iter()
+            .map(|p| (p[axis] / norm(p)).powi(2))
+            .sum::<f64>()
+            / patch.len() as f64)
+            .sqrt();
         let expected = lidar.range_sigma * rms_cos;
-        assert!((residual / expected - 1.0).abs() < 0.1, "residual {residual}, expected {expected}");
+        assert!(
+            (residual / expected - 1.0).abs() < 0.1,
+            "residual {residual}, expected {expected}"
+        );
     }
     // Dropouts: at most the base rate plus the far-range term lost, at least the base rate.
     let rays = lidar.columns * lidar.elevations_deg.len();
@@ -327,14 +405,20 @@ fn stereo_depth_noise_grows_with_the_square_of_depth() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let (points, scale) = cam.reconstruct(&wall_scene(depth), &pose, &mut rng, 0);
         assert_eq!(scale, 1.0);
-        let patch: Vec<_> = points.iter().filter(|p| p[1].abs() < 3.0 && p[2].abs() < 1.5).copied().collect();
+        let patch: Vec<_> = points
+            .iter()
+            .filter(|p| p[1].abs() < 3.0 && p[2].abs() < 1.5)
+            .copied()
+            .collect();
         assert!(patch.len() > 500, "{}", patch.len());
         let (residual, normal) = plane_fit(&patch);
         assert!(normal.x.abs() > 0.99, "{normal:?}");
         let expected = cam.disparity_sigma * depth * depth / (cam.focal * cam.baseline);
-        assert!((residual / expected - 1.0).abs() < 0.1, "depth {depth}: {residual} vs {expected}");
+        assert!(
+            (residual / expected - 1.0).abs() < 0.1,
+            "depth {depth}: {residual} vs {expected}"
+        );
         sigmas.push(residual);
     }
     assert!((3.5..4.5).contains(&(sigmas[1] / sigmas[0])));
 }
-
