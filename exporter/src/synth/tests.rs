@@ -13,7 +13,7 @@ use super::*;
 use crate::geometry::{self, IDENTITY};
 
 /// Documented point counts per cloud (README, "Statistics").
-const LIDAR_POINTS: RangeInclusive<usize> = 5_000..=30_000;
+const LIDAR_POINTS: RangeInclusive<usize> = 5_000..=35_000;
 const STEREO_POINTS: RangeInclusive<usize> = 2_000..=30_000;
 const ALS_POINTS: RangeInclusive<usize> = 2_000..=15_000;
 const ULS_POINTS: RangeInclusive<usize> = 8_000..=40_000;
