@@ -10,4 +10,5 @@ pub mod export;
 pub mod geometry;
 pub mod import;
 pub mod info;
+pub mod synth;
 pub mod view;

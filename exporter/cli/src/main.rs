@@ -18,6 +18,7 @@ use speal_exporter::info;
 mod baseline;
 mod eval;
 mod register;
+mod synth;
 mod view;
 
 #[derive(Parser)]
@@ -39,8 +40,8 @@ enum Command {
     Export(ExportArgs),
     /// Train a model (arrives with the trainer).
     Train(Rest),
-    /// Generate synthetic data (arrives with the trainer).
-    Synth(Rest),
+    /// Generate a synthetic dataset (kitti, kitti-cs, forest) in the speal-dataset/1 format.
+    Synth(synth::SynthArgs),
     /// Classical baseline on a dataset: FPFH + RANSAC (+ ICP), evaluation JSON.
     Baseline(BaselineArgs),
     /// Render clouds (top and side views) into a PNG.
@@ -218,7 +219,13 @@ fn main() -> ExitCode {
         Command::Eval(a) => run_eval(a),
         Command::Export(a) => run_export(a),
         Command::Train(_) => not_yet("train", "the trainer"),
-        Command::Synth(_) => not_yet("synth", "the trainer"),
+        Command::Synth(a) => match synth::run(&a) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(msg) => {
+                eprintln!("speal synth: {msg}");
+                ExitCode::from(EXIT_FAILURE)
+            }
+        },
         Command::Baseline(a) => run_baseline(a),
         Command::View(a) => match view::run(&a) {
             Ok(()) => ExitCode::SUCCESS,
@@ -250,8 +257,6 @@ fn run_baseline(a: BaselineArgs) -> ExitCode {
             eprintln!("speal baseline: {msg}");
             ExitCode::from(EXIT_FAILURE)
         }
-    }
-}
 
 fn not_yet(cmd: &str, issue: &str) -> ExitCode {
     eprintln!("speal {cmd}: not yet implemented (arrives with {issue})");
