@@ -19,6 +19,8 @@ mod baseline;
 mod eval;
 mod register;
 mod synth;
+#[cfg(feature = "train")]
+mod train;
 mod view;
 
 #[derive(Parser)]
@@ -38,7 +40,11 @@ enum Command {
     Eval(EvalArgs),
     /// Convert a checkpoint (.pth, .pth.tar, .safetensors) into a model blob.
     Export(ExportArgs),
-    /// Train a model (arrives with the trainer).
+    /// Train a model on a dataset: checkpoints, log, validation and the best blob in RUN_DIR.
+    #[cfg(feature = "train")]
+    Train(train::TrainArgs),
+    /// Train a model (this build has no trainer: rebuild with the `train` feature).
+    #[cfg(not(feature = "train"))]
     Train(Rest),
     /// Generate a synthetic dataset (kitti, kitti-cs, forest) in the speal-dataset/1 format.
     Synth(synth::SynthArgs),
@@ -218,7 +224,10 @@ fn main() -> ExitCode {
         Command::Register(a) => run_register(a),
         Command::Eval(a) => run_eval(a),
         Command::Export(a) => run_export(a),
-        Command::Train(_) => not_yet("train", "the trainer"),
+        #[cfg(feature = "train")]
+        Command::Train(a) => ExitCode::from(train::run(a) as u8),
+        #[cfg(not(feature = "train"))]
+        Command::Train(_) => not_yet("train", "a build with the `train` feature"),
         Command::Synth(a) => match synth::run(&a) {
             Ok(()) => ExitCode::SUCCESS,
             Err(msg) => {
@@ -257,6 +266,8 @@ fn run_baseline(a: BaselineArgs) -> ExitCode {
             eprintln!("speal baseline: {msg}");
             ExitCode::from(EXIT_FAILURE)
         }
+    }
+}
 
 fn not_yet(cmd: &str, issue: &str) -> ExitCode {
     eprintln!("speal {cmd}: not yet implemented (arrives with {issue})");
