@@ -58,15 +58,19 @@ impl EmbeddingProjections {
         };
         let d_part = self.proj_d.forward(sinusoidal(upload(dist), div_term));
         let [_, d] = d_part.dims();
-        let a_part = self
-            .proj_a
-            .forward(sinusoidal(upload(angles), div_term))
-            .reshape([pairs, k, d]);
+        let pe = sinusoidal(upload(angles), div_term);
         let a_part = match reduce {
-            Reduce::Max => a_part.max_dim(1),
-            Reduce::Mean => a_part.mean_dim(1),
-        }
-        .reshape([pairs, d]);
+            Reduce::Max => self
+                .proj_a
+                .forward(pe)
+                .reshape([pairs, k, d])
+                .max_dim(1)
+                .reshape([pairs, d]),
+            // The mean commutes with the affine map: one projection per pair, not k.
+            Reduce::Mean => self
+                .proj_a
+                .forward(pe.reshape([pairs, k, d]).mean_dim(1).reshape([pairs, d])),
+        };
         (d_part + a_part).reshape([l, l, d])
     }
 }

@@ -67,7 +67,9 @@ fn split_pair_heads(e: Tensor<3>, h: usize) -> Tensor<4> {
     e.reshape([l, m, h, d / h]).permute([2, 0, 1, 3])
 }
 
-/// A Linear applied to every pair embedding, `[L, M, d]` → `[L, M, out]`.
+/// A Linear applied to every pair embedding, `[L, M, d]` → `[L, M, out]` (the literal
+/// formulation of the pair scores, kept as the oracle of [`projected_pair_scores`]).
+#[cfg(test)]
 fn pair_linear(lin: &Linear, e: Tensor<3>) -> Tensor<3> {
     let [l, m, d] = e.dims();
     let y = lin.forward(e.reshape([l * m, d]));
@@ -75,12 +77,27 @@ fn pair_linear(lin: &Linear, e: Tensor<3>) -> Tensor<3> {
     y.reshape([l, m, out])
 }
 
-/// `q_hi · E_hij` for `q` `[H, L, d_h]` and pair embeddings `E` `[H, L, M, d_h]` → `[H, L, M]`.
+/// `q_hi · E_hij` for `q` `[H, L, d_h]` and pair embeddings `E` `[H, L, M, d_h]` → `[H, L, M]`
+/// (the literal formulation, oracle of [`projected_pair_scores`]).
+#[cfg(test)]
 fn pair_scores(q: &Tensor<3>, e: Tensor<4>) -> Tensor<3> {
     let [h, l, dh] = q.dims();
     let [_, _, m, _] = e.dims();
     e.matmul(q.clone().reshape([h, l, dh, 1]))
         .reshape([h, l, m])
+}
+
+/// `q_hi · (W r_ij + b)_h` → `[H, L, M]` for `q` `[H, L, d_h]`, pair embeddings `r` `[L, M, d]`
+/// and the projection `lin` (d → d, head-major output channels, facts §8 item 25), without
+/// projecting the `L·M` embeddings: the query is moved through the projection instead,
+/// `(W_hᵀ q_hi) · r_ij + q_hi · b_h`, which is `H·d` multiply-adds per pair instead of `d²`
+/// and never materialises the projected `[H, L, M, d_h]` tensor (nor its gradient).
+fn projected_pair_scores(q: &Tensor<3>, lin: &Linear, r: &Tensor<3>) -> Tensor<3> {
+    let [h, _, dh] = q.dims();
+    let [_, _, d] = r.dims();
+    let qw = q.clone().matmul(lin.weight.val().reshape([h, dh, d]));
+    let qb = q.clone().matmul(lin.bias.val().reshape([h, dh, 1]));
+    r.clone().matmul(qw.permute([1, 2, 0])).permute([2, 0, 1]) + qb
 }
 
 impl AttentionLayer {
@@ -183,12 +200,10 @@ impl AttentionLayer {
         let v = split_heads(self.proj_v.forward(x.clone()), h);
         let mut scores = q.clone().matmul(k.transpose());
         if let Some(proj_p) = &self.proj_p {
-            let p = split_pair_heads(pair_linear(proj_p, rp.clone()), h);
-            scores = scores + pair_scores(&q, p);
+            scores = scores + projected_pair_scores(&q, proj_p, rp);
         }
         if let (Some(proj_s), Some(rs)) = (&self.proj_s, rs) {
-            let s = split_pair_heads(pair_linear(proj_s, rs.clone()), h);
-            scores = scores + pair_scores(&q, s);
+            scores = scores + projected_pair_scores(&q, proj_s, rs);
         }
         let a = softmax(scores.div_scalar((dh as f64).sqrt()), 2);
         let o = merge_heads(a.clone().matmul(v));
@@ -598,5 +613,75 @@ impl CoarseHead {
             ref_: cloud(r),
             src: cloud(s),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::module::Param;
+    use burn::tensor::{Distribution, Tensor};
+
+    use super::super::blocks::Linear;
+    use super::super::embedding::{EmbeddingProjections, Reduce};
+    use super::super::plain_device;
+    use super::{pair_linear, pair_scores, projected_pair_scores, split_pair_heads};
+
+    fn random<const D: usize>(shape: [usize; D]) -> Tensor<D> {
+        Tensor::random(shape, Distribution::Uniform(-1.0, 1.0), &plain_device())
+    }
+
+    fn linear(d: usize) -> Linear {
+        Linear {
+            weight: Param::from_tensor(random([d, d]).div_scalar((d as f32).sqrt())),
+            bias: Param::from_tensor(random([d])),
+        }
+    }
+
+    fn max_abs_diff<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> (f32, f32) {
+        let scale = b.clone().abs().max().into_scalar::<f32>();
+        ((a - b).abs().max().into_scalar::<f32>(), scale)
+    }
+
+    /// The folded pair scores equal the literal projection of every pair embedding.
+    #[test]
+    fn projected_pair_scores_match_the_literal_projection() {
+        let (h, l, m, d) = (4, 23, 19, 32);
+        let lin = linear(d);
+        let q = random([h, l, d / h]);
+        let r = random([l, m, d]);
+        let literal = pair_scores(&q, split_pair_heads(pair_linear(&lin, r.clone()), h));
+        let folded = projected_pair_scores(&q, &lin, &r);
+        assert_eq!(folded.dims(), [h, l, m]);
+        let (err, scale) = max_abs_diff(folded, literal);
+        assert!(scale > 0.5, "degenerate problem");
+        assert!(err <= 1e-5 * scale, "max |Δ| = {err} at scale {scale}");
+    }
+
+    /// The mean-reduced embedding projects the mean encoding once, as the mean of the k
+    /// projections.
+    #[test]
+    fn mean_reduction_before_projection_matches_the_literal_embedding() {
+        let (l, k, d) = (9, 3, 16);
+        let proj = EmbeddingProjections {
+            proj_d: linear(d),
+            proj_a: linear(d),
+        };
+        let div_term = random([d / 2]).abs();
+        let dist: Vec<f32> = (0..l * l).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
+        let angles: Vec<f32> = (0..l * l * k).map(|i| (i as f32 * 0.11).cos()).collect();
+        let device = plain_device();
+        let up = |v: &[f32]| Tensor::<1>::from_floats(v, &device);
+        let sin = |x: Tensor<1>| super::super::embedding::sinusoidal(x, &div_term);
+        let literal = proj.proj_d.forward(sin(up(&dist)))
+            + proj
+                .proj_a
+                .forward(sin(up(&angles)))
+                .reshape([l * l, k, d])
+                .mean_dim(1)
+                .reshape([l * l, d]);
+        let folded = proj.embed(l, dist, (angles, k), Reduce::Mean, &div_term);
+        let (err, scale) = max_abs_diff(folded.reshape([l * l, d]), literal);
+        assert!(scale > 0.5, "degenerate problem");
+        assert!(err <= 1e-5 * scale, "max |Δ| = {err} at scale {scale}");
     }
 }
