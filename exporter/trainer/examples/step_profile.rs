@@ -3,9 +3,10 @@
 //! random patch pairs, a scalar loss over all outputs and the backward pass, on the autodiff
 //! device, for `speal-lidar` (N_s = 32) and `geotransformer-lidar` (N_s = 0).
 //!
-//! `cargo run --release -p speal-trainer --example step_profile -- [DIR] [POINTS] [STEPS]`
+//! `cargo run --release -p speal-trainer --example step_profile -- [DIR] [POINTS] [STEPS] [OT]`
 //! (DIR holds `ref.npy` and `src.npy`; default the bench pair of the shared data, 8 000 points
-//! per cloud, 2 steps per preset, the first a warm-up).
+//! per cloud, 2 steps per preset, the first a warm-up; OT `f32` (default, the training form)
+//! or `f64`).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -18,7 +19,7 @@ use speal_core::workspace::{Capacity, Carver};
 use speal_exporter::blob::SplitMix64;
 use speal_exporter::cloud::read_cloud;
 use speal_exporter::import::{StateDict, TensorData as StateTensor};
-use speal_trainer::reference::registration::{optimal_transport, patch_scores};
+use speal_trainer::reference::registration::{optimal_transport, optimal_transport_f32, patch_scores};
 use speal_trainer::reference::{Reference, autodiff_device};
 
 /// Pairs of patches in the point matching loss: 128 superpoint + 32 skeletal ground truth.
@@ -69,6 +70,11 @@ fn main() {
     );
     let keep: usize = args.get(2).map_or(8000, |s| s.parse().expect("POINTS"));
     let steps: usize = args.get(3).map_or(2, |s| s.parse().expect("STEPS"));
+    let ot = match args.get(4).map_or("f32", String::as_str) {
+        "f32" => optimal_transport_f32,
+        "f64" => optimal_transport,
+        other => panic!("OT must be f32 or f64, not {other}"),
+    };
     let read = |name: &str| {
         let path = dir.join(name);
         read_cloud(&path)
@@ -134,7 +140,7 @@ fn main() {
             let scores = patch_scores(fr, fs);
             let valid = Tensor::<2, Int>::ones([PATCH_PAIRS, k], &device).equal_elem(1);
             let valid: Tensor<2, Bool> = valid;
-            let q = optimal_transport(scores, valid.clone(), valid, model.alpha, iterations);
+            let q = ot(scores, valid.clone(), valid, model.alpha, iterations);
             let t_ot = secs(t);
 
             let t = Instant::now();

@@ -10,6 +10,12 @@
 //! only released by a backward pass, so inference belongs on the plain device (use
 //! [`burn::module::Module::valid`] to move a trained model there).
 //!
+//! A training step (spec §5, facts §6) calls [`Reference::backbone_features`] and
+//! [`Reference::coarse`] on the autodiff device, gathers the fine features of its ground-truth
+//! patch pairs, then [`registration::patch_scores`] and [`registration::optimal_transport_f32`]
+//! (the f32 form of [`registration::optimal_transport`], which stays the inference form).
+//! `examples/step_profile.rs` times these phases.
+//!
 //! Trainable tensors are burn [`Param`]s; the KPConv `kernel_points` and the transformer's
 //! `div_term` are plain constant tensors (buffers: loaded from the checkpoint, never trained or
 //! regenerated, facts §8 item 1, §4.2).

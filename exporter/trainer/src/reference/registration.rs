@@ -119,9 +119,10 @@ pub fn patch_scores(ref_feats: Tensor<3>, src_feats: Tensor<3>) -> Tensor<3> {
         .div_scalar((c as f32).sqrt())
 }
 
-/// Max-shifted log-sum-exp along `dim`, keeping it.
+/// Max-shifted log-sum-exp along `dim`, keeping it. The shift is detached: neither the value
+/// nor the gradient of a log-sum-exp depends on it, so its backward is only the softmax.
 fn log_sum_exp(x: Tensor<3>, dim: usize) -> Tensor<3> {
-    let top = x.clone().max_dim(dim);
+    let top = x.clone().max_dim(dim).detach();
     let shifted = x - top.clone();
     top + shifted.exp().sum_dim(dim).log()
 }
@@ -129,6 +130,9 @@ fn log_sum_exp(x: Tensor<3>, dim: usize) -> Tensor<3> {
 /// The learnable log-domain optimal transport (facts §5.4) of a batch: scores `[P, K, K]`,
 /// slot validity `[P, K]` per side, dustbin score `alpha`. Returns `Q` `[P, K+1, K+1]` in f64.
 /// A pair without a valid row or column gets `Q = −1e12` everywhere.
+///
+/// This is the inference and validation form (the converged value without f32
+/// accumulation); a training step calls [`optimal_transport_f32`], the same iteration in f32.
 pub fn optimal_transport(
     scores: Tensor<3>,
     ref_valid: Tensor<2, Bool>,
@@ -136,17 +140,48 @@ pub fn optimal_transport(
     alpha: f32,
     iterations: usize,
 ) -> Tensor<3> {
+    sinkhorn(scores, ref_valid, src_valid, alpha, iterations, DType::F64)
+}
+
+/// [`optimal_transport`] in f32, for the point matching loss of a training step (facts §6):
+/// the same cells, marginals and iterations; `Q` `[P, K+1, K+1]` in f32. Half the memory of
+/// the f64 form for the graph the backward pass keeps, at f32 rounding of the iterates.
+pub fn optimal_transport_f32(
+    scores: Tensor<3>,
+    ref_valid: Tensor<2, Bool>,
+    src_valid: Tensor<2, Bool>,
+    alpha: f32,
+    iterations: usize,
+) -> Tensor<3> {
+    sinkhorn(scores, ref_valid, src_valid, alpha, iterations, DType::F32)
+}
+
+/// The log-domain Sinkhorn iteration of facts §5.4 in `dtype` (F32 or F64).
+fn sinkhorn(
+    scores: Tensor<3>,
+    ref_valid: Tensor<2, Bool>,
+    src_valid: Tensor<2, Bool>,
+    alpha: f32,
+    iterations: usize,
+    dtype: DType,
+) -> Tensor<3> {
     let device = scores.device();
     let [p, k, _] = scores.dims();
     let n = k + 1;
+    let full = |shape: [usize; 3], v: f64| -> Tensor<3> {
+        let len = shape.iter().product();
+        if dtype == DType::F64 {
+            tensor_f64(vec![v; len], shape, &device)
+        } else {
+            tensor_f32(vec![v as f32; len], shape, &device)
+        }
+    };
     if p == 0 {
-        return tensor_f64(Vec::new(), [0, n, n], &device);
+        return full([0, n, n], 0.0);
     }
-    let f64_full =
-        |shape: [usize; 3], v: f64| tensor_f64(vec![v; shape.iter().product()], shape, &device);
     let alpha = f64::from(alpha);
-    let top = Tensor::cat(vec![scores.cast(DType::F64), f64_full([p, k, 1], alpha)], 2);
-    let z = Tensor::cat(vec![top, f64_full([p, 1, n], alpha)], 1);
+    let top = Tensor::cat(vec![scores.cast(dtype), full([p, k, 1], alpha)], 2);
+    let z = Tensor::cat(vec![top, full([p, 1, n], alpha)], 1);
     let with_dustbin = |m: Tensor<2, Bool>| {
         let yes = Tensor::<2, Int>::ones([p, 1], &device).equal_elem(1);
         Tensor::cat(vec![m, yes], 1)
@@ -162,7 +197,7 @@ pub fn optimal_transport(
         .bool_and(cv.clone().reshape([p, 1, n]).expand([p, n, n]));
     let z = z.mask_fill(cell.bool_not(), MASKED);
 
-    let count = |m: Tensor<2, Bool>| m.int().sum_dim(1).float().cast(DType::F64);
+    let count = |m: Tensor<2, Bool>| m.int().sum_dim(1).float().cast(dtype);
     let (nr, nc) = (count(ref_valid), count(src_valid));
     let empty = nr
         .clone()
@@ -177,7 +212,7 @@ pub fn optimal_transport(
     let log_mu = marginal(rv, nc);
     let log_nu = marginal(cv, nr);
 
-    let mut u = tensor_f64(vec![0.0; p * n], [p, n], &device);
+    let mut u = full([p, n, 1], 0.0).reshape([p, n]);
     let mut v = u.clone();
     for _ in 0..iterations {
         let rows = z.clone() + v.clone().reshape([p, 1, n]);
@@ -468,4 +503,92 @@ pub fn register(
         transform,
         inliers,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{Bool, DType, Distribution, Tensor};
+
+    use super::{MASKED, optimal_transport, optimal_transport_f32};
+    use crate::reference::select::{read_f64, tensor_bool};
+    use crate::reference::{autodiff_device, plain_device};
+
+    const P: usize = 5;
+    const K: usize = 7;
+
+    /// Slot validity with a partly padded pair and a pair without any valid src slot.
+    fn validity(device: &burn::tensor::Device) -> (Tensor<2, Bool>, Tensor<2, Bool>) {
+        let rv: Vec<bool> = (0..P * K).map(|i| i % K < K - (i / K) % 3).collect();
+        let cv: Vec<bool> = (0..P * K).map(|i| i / K != 3 && i % K != 2).collect();
+        (tensor_bool(rv, [P, K], device), tensor_bool(cv, [P, K], device))
+    }
+
+    fn read(q: Tensor<3>) -> Vec<f64> {
+        read_f64(q.cast(DType::F64), "Q").unwrap()
+    }
+
+    /// The f32 iteration agrees with the f64 one cell by cell, masks included.
+    #[test]
+    fn f32_transport_agrees_with_f64() {
+        let device = plain_device();
+        let scores = Tensor::<3>::random([P, K, K], Distribution::Uniform(-3.0, 3.0), &device);
+        let (rv, cv) = validity(&device);
+        let q64 = read(optimal_transport(scores.clone(), rv.clone(), cv.clone(), 0.7, 100));
+        let q32 = read(optimal_transport_f32(scores, rv, cv, 0.7, 100));
+        let mut finite = 0;
+        for (a, b) in q32.iter().zip(&q64) {
+            if *b == MASKED {
+                assert_eq!(*a, f64::from(MASKED as f32));
+            } else {
+                finite += 1;
+                assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "{a} vs {b}");
+            }
+        }
+        assert!(finite > P * K * K / 2, "{finite} unmasked cells");
+    }
+
+    /// The autodiff gradient of a weighted sum of Q with respect to the scores matches central
+    /// finite differences of the f64 transport.
+    #[test]
+    fn transport_gradient_matches_finite_differences() {
+        let plain = plain_device();
+        let scores = Tensor::<3>::random([P, K, K], Distribution::Uniform(-2.0, 2.0), &plain);
+        let weights = Tensor::<3>::random([P, K + 1, K + 1], Distribution::Uniform(-1.0, 1.0), &plain);
+        let (rv, cv) = validity(&plain);
+        let values = scores.clone().try_into_vec_as::<f32>().unwrap();
+        let w = read(weights.clone());
+        // The loss ignores masked cells (their value is a constant).
+        let loss = |s: &[f32]| -> f64 {
+            let t = Tensor::<3>::from_floats(burn::tensor::TensorData::new(s.to_vec(), [P, K, K]), &plain);
+            let q = read(optimal_transport(t, rv.clone(), cv.clone(), 0.5, 100));
+            q.iter().zip(&w).filter(|(q, _)| **q != MASKED).map(|(q, w)| q * w).sum()
+        };
+
+        let device = autodiff_device();
+        let s = Tensor::<3>::from_floats(burn::tensor::TensorData::new(values.clone(), [P, K, K]), &device)
+            .require_grad();
+        let (arv, acv) = validity(&device);
+        for q_fn in [optimal_transport, optimal_transport_f32] {
+            let q = q_fn(s.clone(), arv.clone(), acv.clone(), 0.5, 100).cast(DType::F32);
+            let keep = q.clone().greater_elem(-1e11).float();
+            let w = Tensor::<3>::from_floats(
+                burn::tensor::TensorData::new(weights.clone().try_into_vec_as::<f32>().unwrap(), [P, K + 1, K + 1]),
+                &device,
+            );
+            let grads = (q * keep * w).sum().backward();
+            let g = s.grad(&grads).unwrap().try_into_vec_as::<f32>().unwrap();
+            let h = 1e-2f32;
+            let mut checked = 0;
+            for i in (0..P * K * K).step_by(3) {
+                let (mut up, mut down) = (values.clone(), values.clone());
+                up[i] += h;
+                down[i] -= h;
+                let fd = (loss(&up) - loss(&down)) / f64::from(up[i] - down[i]);
+                let got = f64::from(g[i]);
+                assert!((got - fd).abs() <= 2e-3 * fd.abs().max(0.1), "cell {i}: {got} vs {fd}");
+                checked += 1;
+            }
+            assert!(checked > 50);
+        }
+    }
 }
