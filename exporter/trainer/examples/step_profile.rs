@@ -19,7 +19,9 @@ use speal_core::workspace::{Capacity, Carver};
 use speal_exporter::blob::SplitMix64;
 use speal_exporter::cloud::read_cloud;
 use speal_exporter::import::{StateDict, TensorData as StateTensor};
-use speal_trainer::reference::registration::{optimal_transport, optimal_transport_f32, patch_scores};
+use speal_trainer::reference::registration::{
+    optimal_transport, optimal_transport_f32, patch_scores,
+};
 use speal_trainer::reference::{Reference, autodiff_device};
 
 /// Pairs of patches in the point matching loss: 128 superpoint + 32 skeletal ground truth.
@@ -128,10 +130,8 @@ fn main() {
                 let idx: Vec<i64> = (0..PATCH_PAIRS * k)
                     .map(|_| (prng.next_u64() % n as u64) as i64)
                     .collect();
-                let idx = Tensor::<1, Int>::from_data(
-                    TensorData::new(idx, [PATCH_PAIRS * k]),
-                    &device,
-                );
+                let idx =
+                    Tensor::<1, Int>::from_data(TensorData::new(idx, [PATCH_PAIRS * k]), &device);
                 let [_, c] = feats.dims();
                 feats.clone().select(0, idx).reshape([PATCH_PAIRS, k, c])
             };

@@ -520,7 +520,10 @@ mod tests {
     fn validity(device: &burn::tensor::Device) -> (Tensor<2, Bool>, Tensor<2, Bool>) {
         let rv: Vec<bool> = (0..P * K).map(|i| i % K < K - (i / K) % 3).collect();
         let cv: Vec<bool> = (0..P * K).map(|i| i / K != 3 && i % K != 2).collect();
-        (tensor_bool(rv, [P, K], device), tensor_bool(cv, [P, K], device))
+        (
+            tensor_bool(rv, [P, K], device),
+            tensor_bool(cv, [P, K], device),
+        )
     }
 
     fn read(q: Tensor<3>) -> Vec<f64> {
@@ -533,7 +536,13 @@ mod tests {
         let device = plain_device();
         let scores = Tensor::<3>::random([P, K, K], Distribution::Uniform(-3.0, 3.0), &device);
         let (rv, cv) = validity(&device);
-        let q64 = read(optimal_transport(scores.clone(), rv.clone(), cv.clone(), 0.7, 100));
+        let q64 = read(optimal_transport(
+            scores.clone(),
+            rv.clone(),
+            cv.clone(),
+            0.7,
+            100,
+        ));
         let q32 = read(optimal_transport_f32(scores, rv, cv, 0.7, 100));
         let mut finite = 0;
         for (a, b) in q32.iter().zip(&q64) {
@@ -553,26 +562,40 @@ mod tests {
     fn transport_gradient_matches_finite_differences() {
         let plain = plain_device();
         let scores = Tensor::<3>::random([P, K, K], Distribution::Uniform(-2.0, 2.0), &plain);
-        let weights = Tensor::<3>::random([P, K + 1, K + 1], Distribution::Uniform(-1.0, 1.0), &plain);
+        let weights =
+            Tensor::<3>::random([P, K + 1, K + 1], Distribution::Uniform(-1.0, 1.0), &plain);
         let (rv, cv) = validity(&plain);
         let values = scores.clone().try_into_vec_as::<f32>().unwrap();
         let w = read(weights.clone());
-        // The loss ignores masked cells (their value is a constant).
+        // The loss ignores the cells of masked rows and columns (about −1e12, constant).
         let loss = |s: &[f32]| -> f64 {
-            let t = Tensor::<3>::from_floats(burn::tensor::TensorData::new(s.to_vec(), [P, K, K]), &plain);
+            let t = Tensor::<3>::from_floats(
+                burn::tensor::TensorData::new(s.to_vec(), [P, K, K]),
+                &plain,
+            );
             let q = read(optimal_transport(t, rv.clone(), cv.clone(), 0.5, 100));
-            q.iter().zip(&w).filter(|(q, _)| **q != MASKED).map(|(q, w)| q * w).sum()
+            q.iter()
+                .zip(&w)
+                .filter(|(q, _)| **q > -1e11)
+                .map(|(q, w)| q * w)
+                .sum()
         };
 
         let device = autodiff_device();
-        let s = Tensor::<3>::from_floats(burn::tensor::TensorData::new(values.clone(), [P, K, K]), &device)
-            .require_grad();
+        let s = Tensor::<3>::from_floats(
+            burn::tensor::TensorData::new(values.clone(), [P, K, K]),
+            &device,
+        )
+        .require_grad();
         let (arv, acv) = validity(&device);
         for q_fn in [optimal_transport, optimal_transport_f32] {
             let q = q_fn(s.clone(), arv.clone(), acv.clone(), 0.5, 100).cast(DType::F32);
             let keep = q.clone().greater_elem(-1e11).float();
             let w = Tensor::<3>::from_floats(
-                burn::tensor::TensorData::new(weights.clone().try_into_vec_as::<f32>().unwrap(), [P, K + 1, K + 1]),
+                burn::tensor::TensorData::new(
+                    weights.clone().try_into_vec_as::<f32>().unwrap(),
+                    [P, K + 1, K + 1],
+                ),
                 &device,
             );
             let grads = (q * keep * w).sum().backward();
@@ -585,7 +608,10 @@ mod tests {
                 down[i] -= h;
                 let fd = (loss(&up) - loss(&down)) / f64::from(up[i] - down[i]);
                 let got = f64::from(g[i]);
-                assert!((got - fd).abs() <= 2e-3 * fd.abs().max(0.1), "cell {i}: {got} vs {fd}");
+                assert!(
+                    (got - fd).abs() <= 2e-3 * fd.abs().max(0.1),
+                    "cell {i}: {got} vs {fd}"
+                );
                 checked += 1;
             }
             assert!(checked > 50);
