@@ -37,7 +37,12 @@ fn gt() -> [[f64; 4]; 4] {
     let npy = npyz::NpyFile::new(&bytes[..]).expect("npy");
     let v: Vec<f64> = match npy.dtype().descr().as_str() {
         "'<f8'" => npy.into_vec::<f64>().expect("f64"),
-        _ => npy.into_vec::<f32>().expect("f32").into_iter().map(f64::from).collect(),
+        _ => npy
+            .into_vec::<f32>()
+            .expect("f32")
+            .into_iter()
+            .map(f64::from)
+            .collect(),
     };
     std::array::from_fn(|i| std::array::from_fn(|k| v[i * 4 + k]))
 }
@@ -62,7 +67,9 @@ fn bench(c: &mut Criterion) {
         let mut state = AdamState::default();
         let mut step = |seed: u64| {
             let out = train_step(&config, &weights, &keys, &pair, seed).expect("step");
-            state.update(&adam, &mut weights, &out.grads).expect("update");
+            state
+                .update(&adam, &mut weights, &out.grads)
+                .expect("update");
             out.losses
         };
         let mut times = [0.0f64; 3];

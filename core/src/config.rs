@@ -222,7 +222,7 @@ pub enum Preset {
     GeoTransformer3DMatchSmall,
     /// `SpealKittiSmall`: the reduced KITTI layout with a 16-point skeleton branch.
     SpealKittiSmall,
-    /// Compact SPEAL layout for LiDAR, trained on CPU (4 stages, init 32, hidden 64, N_s 32).
+    /// Compact SPEAL layout for LiDAR, trained on CPU (5 stages, init 32, hidden 64, N_s 32).
     SpealLidar,
     /// The GeoTransformer ablation of [`Preset::SpealLidar`] (N_s = 0).
     GeoTransformerLidar,
@@ -406,27 +406,23 @@ impl ModelConfig {
     }
 
     /// Compact SPEAL layout for LiDAR scans at 0.3 m voxels, sized to train on a CPU: the KITTI
-    /// pyramid cut to 4 stages (superpoints on a 2.4 m grid, σ_d = τ = 2.4 m), init 32 (GroupNorm
-    /// 16), fine 128, transformer 512 → 64 (4 heads) → 128, `[self, cross] × 3`, N_s 32
-    /// (MLP 128, 64; N_cs 32, N_k 16), patches of 64 points. Neighbour limits are the KITTI
-    /// preset's first four until calibrated on training data (facts §1.7).
+    /// pyramid (5 stages, superpoints on a 4.8 m grid, σ_d = τ = 4.8 m) at a quarter of its
+    /// widths in the backbone — init 32 (GroupNorm 16), fine 128, coarse 1024 — and a
+    /// transformer 1024 → 64 (4 heads) → 128, `[self, cross] × 3`, N_s 32 (MLP 128, 64; N_cs 32,
+    /// N_k 16), patches of 64 points. Neighbour limits are the KITTI preset's until calibrated
+    /// on training data (facts §1.7).
     pub const fn speal_lidar() -> ModelConfig {
         let mut c = Self::speal_kitti();
-        c.backbone.num_stages = 4;
         c.backbone.init_dim = 32;
         c.backbone.group_norm = 16;
         c.backbone.output_dim = 128;
-        c.backbone.neighbor_limits = limits([55, 52, 47, 43]);
-        c.transformer.input_dim = 32 << 4;
+        c.transformer.input_dim = 32 << 5;
         c.transformer.hidden_dim = 64;
         c.transformer.output_dim = 128;
-        c.transformer.sigma_d = 2.4;
         c.skeleton.num_skeleton = 32;
-        c.skeleton.sigma_d = 2.4;
         c.skeleton.mlp_hidden = [128, 64];
         c.skeleton.num_correspondences = 32;
         c.skeleton.num_kept = 16;
-        c.skeleton.spectral_tau = 2.4;
         c.matching.num_points_in_patch = 64;
         c
     }
@@ -439,7 +435,7 @@ impl ModelConfig {
         c.backbone.init_dim = 8;
         c.backbone.group_norm = 4;
         c.backbone.output_dim = 32;
-        c.transformer.input_dim = 8 << 4;
+        c.transformer.input_dim = 8 << 5;
         c.transformer.hidden_dim = 32;
         c.transformer.output_dim = 32;
         c.transformer.num_heads = 2;

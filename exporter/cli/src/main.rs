@@ -269,6 +269,7 @@ fn run_baseline(a: BaselineArgs) -> ExitCode {
     }
 }
 
+#[cfg(not(feature = "train"))]
 fn not_yet(cmd: &str, issue: &str) -> ExitCode {
     eprintln!("speal {cmd}: not yet implemented (arrives with {issue})");
     ExitCode::from(EXIT_NOT_IMPLEMENTED)

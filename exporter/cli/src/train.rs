@@ -18,10 +18,12 @@ use speal_trainer::train::run::{TrainOptions, train};
 /// Arguments of `speal train`.
 #[derive(Args)]
 #[command(group(ArgGroup::new("model").args(["preset", "config"])))]
-#[command(after_help = "RUN_DIR receives config.json (the model configuration with the \
+#[command(
+    after_help = "RUN_DIR receives config.json (the model configuration with the \
 calibrated neighbour limits), train.json, log.jsonl (one JSON object per step and per \
 validation), checkpoint/ (weights, optimiser state, step), best.safetensors and best.speal. \
-Ctrl-C writes a checkpoint and exits with code 130; --resume continues bit for bit.")]
+Ctrl-C writes a checkpoint and exits with code 130; --resume continues bit for bit."
+)]
 pub struct TrainArgs {
     /// Model preset (e.g. speal-lidar, geotransformer-lidar, speal-tiny).
     #[arg(long, value_name = "NAME")]
@@ -114,7 +116,9 @@ pub fn run(a: TrainArgs) -> i32 {
 
 fn run_inner(a: &TrainArgs) -> Result<i32, String> {
     let mut config = base_config(a)?;
-    config.validate().map_err(|e| format!("model configuration: {e}"))?;
+    config
+        .validate()
+        .map_err(|e| format!("model configuration: {e}"))?;
     let data = Dataset::open(&a.dataset).map_err(|e| e.to_string())?;
     let val = a
         .val
@@ -124,27 +128,36 @@ fn run_inner(a: &TrainArgs) -> Result<i32, String> {
     if data.is_empty() {
         return Err(format!("{}: no pairs to train on", a.dataset.display()));
     }
-    let augmentation = (!a.no_augment).then(|| match data.setting.as_deref() {
+    let augmentation = (!a.no_augment).then_some(match data.setting.as_deref() {
         Some("3dmatch") => Augmentation::THREEDMATCH,
         _ => Augmentation::KITTI,
     });
     if !a.resume && !a.no_calibrate {
-        let samples = (0..data.len()).cycle().take(4 * data.len()).enumerate().map(|(k, i)| {
-            data.load(i).map(|p| {
-                let mut rng = ChaCha8Rng::seed_from_u64(a.seed ^ (k as u64).wrapping_mul(0x9E37));
-                match &augmentation {
-                    Some(aug) => training_sample(&p, a.point_limit, aug, &mut rng),
-                    None => p,
-                }
-            })
-        });
+        let samples = (0..data.len())
+            .cycle()
+            .take(4 * data.len())
+            .enumerate()
+            .map(|(k, i)| {
+                data.load(i).map(|p| {
+                    let mut rng =
+                        ChaCha8Rng::seed_from_u64(a.seed ^ (k as u64).wrapping_mul(0x9E37));
+                    match &augmentation {
+                        Some(aug) => training_sample(&p, a.point_limit, aug, &mut rng),
+                        None => p,
+                    }
+                })
+            });
         let c = calibrate(&config, samples).map_err(|e| e.to_string())?;
         config = c.apply(config);
         println!(
             "neighbour limits calibrated on {} samples: {:?}{}",
             c.samples,
             c.limits,
-            if c.reached_threshold { "" } else { " (the samples ran out before 2000 counts per level)" }
+            if c.reached_threshold {
+                ""
+            } else {
+                " (the samples ran out before 2000 counts per level)"
+            }
         );
     }
     let seed = if a.resume {
@@ -152,7 +165,9 @@ fn run_inner(a: &TrainArgs) -> Result<i32, String> {
     } else {
         a.seed
     };
-    let steps = a.steps.unwrap_or(a.epochs.saturating_mul(data.len() as u64));
+    let steps = a
+        .steps
+        .unwrap_or(a.epochs.saturating_mul(data.len() as u64));
     let opts = TrainOptions {
         seed,
         steps,
@@ -185,16 +200,27 @@ fn run_inner(a: &TrainArgs) -> Result<i32, String> {
         "steps: {} ({} skipped){}",
         summary.steps,
         summary.skipped,
-        if summary.interrupted { ", interrupted: checkpoint written" } else { "" }
+        if summary.interrupted {
+            ", interrupted: checkpoint written"
+        } else {
+            ""
+        }
     );
     if let Some((first, last)) = summary.loss_first_last {
         println!("loss: first 10 % {first:.4}, last 10 % {last:.4}");
     }
     if let Some(b) = summary.best {
-        println!("best validation: step {}, RR {:.3}, IR {:.3}", b.step, b.rr, b.ir);
+        println!(
+            "best validation: step {}, RR {:.3}, IR {:.3}",
+            b.step, b.rr, b.ir
+        );
     }
     println!("run folder: {}", a.out.display());
-    Ok(if summary.interrupted { EXIT_INTERRUPTED } else { 0 })
+    Ok(if summary.interrupted {
+        EXIT_INTERRUPTED
+    } else {
+        0
+    })
 }
 
 fn read_seed(run: &std::path::Path) -> Option<u64> {

@@ -98,10 +98,8 @@ fn info_on_a_corrupted_blob_fails_with_the_reason() {
 
 #[test]
 fn later_subcommands_refuse_clearly() {
-    for cmd in ["register"] {
-        let out = speal().args([cmd, "a", "b"]).output().unwrap();
-        assert_eq!(out.status.code(), Some(3), "{cmd}");
-        let err = String::from_utf8(out.stderr).unwrap();
-        assert!(err.contains("not yet implemented"), "{cmd}: {err}");
-    }
+    let out = speal().args(["register", "a", "b"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(3));
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(err.contains("not yet implemented"), "{err}");
 }

@@ -206,8 +206,8 @@ pub fn write_safetensors(
             .map_err(|e| format(format!("tensor {k}: {e}")))?;
         views.push((k.as_str(), view));
     }
-    let data = safetensors::serialize(views, metadata)
-        .map_err(|e| format(format!("serialising: {e}")))?;
+    let data =
+        safetensors::serialize(views, metadata).map_err(|e| format(format!("serialising: {e}")))?;
     let tmp = path.with_extension("safetensors.partial");
     let io = |e: std::io::Error| format(format!("writing: {e}"));
     std::fs::write(&tmp, data).map_err(io)?;

@@ -72,7 +72,9 @@ pub enum AdamError {
         reason: String,
     },
     /// A gradient is NaN or infinite: the step is refused and nothing changes.
-    #[error("non-finite gradient of {0}: the step was skipped (lower the learning rate or check the data)")]
+    #[error(
+        "non-finite gradient of {0}: the step was skipped (lower the learning rate or check the data)"
+    )]
     NonFinite(String),
 }
 

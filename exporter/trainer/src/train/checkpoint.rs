@@ -203,7 +203,11 @@ mod tests {
         let back = load(run.path()).unwrap();
         assert_eq!(back, ckpt);
         let bits = |c: &Checkpoint| -> Vec<u32> {
-            c.weights.tensors["a.weight"].values.iter().map(|v| v.to_bits()).collect()
+            c.weights.tensors["a.weight"]
+                .values
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
         };
         assert_eq!(bits(&back), bits(&ckpt));
         // An interrupted swap: only the old folder is left.

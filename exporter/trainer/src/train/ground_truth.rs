@@ -7,8 +7,8 @@
 //! the plain device.
 
 use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng as StdRng;
 use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng as StdRng;
 use speal_core::input::Point;
 use speal_core::transformer::geometry::{expanded_sq_distance, sq_norms};
 use speal_exporter::geometry::{Matrix4, apply_f32};

@@ -47,8 +47,13 @@ impl ModuleVisitor for FirstValues {
 /// visitor's order (backbone, then head). [`ALPHA`] is not among them.
 pub fn param_keys(config: &ModelConfig) -> Result<Vec<String>, ReferenceError> {
     let mut names = Vec::new();
-    schema::for_each_tensor(config, |k, s| names.push((k.to_string(), s.dims().iter().map(|&d| d as usize).collect::<Vec<_>>())))
-        .map_err(ReferenceError::Config)?;
+    schema::for_each_tensor(config, |k, s| {
+        names.push((
+            k.to_string(),
+            s.dims().iter().map(|&d| d as usize).collect::<Vec<_>>(),
+        ))
+    })
+    .map_err(ReferenceError::Config)?;
     if names.len() >= 1 << 24 {
         return Err(ReferenceError::Input("too many tensors to probe".into()));
     }
@@ -151,13 +156,16 @@ mod tests {
                 .map(String::as_str)
                 .collect();
             assert!(
-                buffers
-                    .iter()
-                    .all(|k| k.ends_with("kernel_points") || k.ends_with("div_term") || *k == ALPHA),
+                buffers.iter().all(|k| k.ends_with("kernel_points")
+                    || k.ends_with("div_term")
+                    || *k == ALPHA),
                 "{buffers:?}"
             );
             assert!(keys.iter().any(|k| k.starts_with("transformer.")));
-            assert_eq!(config.has_skeleton(), keys.iter().any(|k| k.starts_with("sem.")));
+            assert_eq!(
+                config.has_skeleton(),
+                keys.iter().any(|k| k.starts_with("sem."))
+            );
         }
     }
 }

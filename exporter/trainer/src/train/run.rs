@@ -16,6 +16,7 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
+use speal_core::tensor::DType;
 use speal_core::{Model, ModelConfig};
 use speal_exporter::blob::{AlignedBytes, blob_from_fn};
 use speal_exporter::dataset::augment::{Augmentation, training_sample};
@@ -23,7 +24,6 @@ use speal_exporter::dataset::{Dataset, Pair};
 use speal_exporter::eval::Report;
 use speal_exporter::eval::run::{Engine, EvalOptions, evaluate};
 use speal_exporter::import::{StateDict, write_safetensors};
-use speal_core::tensor::DType;
 
 use super::adam::{AdamConfig, AdamState};
 use super::checkpoint::{self, Best, Checkpoint, RunState};
@@ -231,7 +231,6 @@ pub fn train(
     let mut losses = Vec::new();
     let mut skipped = 0u64;
     let mut failures_in_a_row = 0u64;
-    let mut last_error = String::new();
     let mut interrupted = false;
     let mut loaded: Option<(usize, Pair)> = None;
     while state.step < opts.steps {
@@ -281,9 +280,8 @@ pub fn train(
                 skipped += 1;
                 failures_in_a_row += 1;
                 log_line(&log, &json!({"step": step + 1, "pair": id, "skipped": e}))?;
-                last_error = e;
                 if failures_in_a_row >= data.len() as u64 {
-                    return Err(TrainError::NoProgress(failures_in_a_row, last_error));
+                    return Err(TrainError::NoProgress(failures_in_a_row, e));
                 }
             }
         }
@@ -335,8 +333,12 @@ pub fn train(
         skipped,
         interrupted,
         best: state.best,
-        loss_first_last: (!losses.is_empty())
-            .then(|| (mean(&losses[..tenth]), mean(&losses[losses.len() - tenth..]))),
+        loss_first_last: (!losses.is_empty()).then(|| {
+            (
+                mean(&losses[..tenth]),
+                mean(&losses[losses.len() - tenth..]),
+            )
+        }),
     })
 }
 

@@ -22,7 +22,9 @@ use super::loss::{
 };
 use super::params::{ALPHA, gradients};
 use crate::reference::matching::superpoint_matching;
-use crate::reference::registration::{FineCloud, gather_patches, optimal_transport_with, patch_scores};
+use crate::reference::registration::{
+    FineCloud, gather_patches, optimal_transport_with, patch_scores,
+};
 use crate::reference::{Reference, autodiff_device};
 
 /// Loss values of a step, and the coarse precision of its predicted superpoint matches.
@@ -149,15 +151,15 @@ pub fn losses(
         let (fr, vr) = gather_patches(&fine[0], &slots[0], k).map_err(err)?;
         let (fs, vs) = gather_patches(&fine[1], &slots[1], k).map_err(err)?;
         let p = slots[0].len() / k;
-        let mask = |v: Vec<bool>, d: &Device| {
-            Tensor::<2, Bool>::from_data(TensorData::new(v, [p, k]), d)
-        };
+        let mask =
+            |v: Vec<bool>, d: &Device| Tensor::<2, Bool>::from_data(TensorData::new(v, [p, k]), d);
         let q = optimal_transport_with(
             patch_scores(fr, fs),
             mask(vr, &reference.device),
             mask(vs, &reference.device),
             alpha,
             config.matching.num_sinkhorn_iterations as usize,
+            burn::tensor::DType::F32,
         );
         let batch = PatchBatch {
             ref_fine: &clouds[0].fine,
@@ -166,9 +168,12 @@ pub fn losses(
             src_knn: &slots[1],
             k,
         };
-        let labels =
-            point_matching_labels(&batch, &pair.transform, config.training.fine_positive_radius)
-                .map_err(err)?;
+        let labels = point_matching_labels(
+            &batch,
+            &pair.transform,
+            config.training.fine_positive_radius,
+        )
+        .map_err(err)?;
         point_matching_loss(q, &labels).map_err(err)?
     };
     let mut skel_losses = Vec::new();
@@ -261,7 +266,11 @@ pub fn train_step(
     let grads = total.backward();
     let mut by_key = gradients(&reference, keys, &grads).map_err(err)?;
     if let Some(g) = alpha.grad(&grads) {
-        let v = g.into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| err(format!("{e:?}")))?;
+        let v = g
+            .into_data()
+            .convert::<f32>()
+            .try_to_vec::<f32>()
+            .map_err(|e| err(format!("{e:?}")))?;
         by_key.push((ALPHA.to_string(), v));
     }
     Ok(StepOutput {
