@@ -1,0 +1,139 @@
+//! `speal train` end to end on a one-pair synthetic dataset with the tiny preset: the run
+//! folder's files, a resume that extends the run, and `speal eval` / `speal export` on what it
+//! wrote. Needs the `train` feature (the default).
+#![cfg(feature = "train")]
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn speal(args: &[&str], paths: &[&Path]) -> Output {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_speal"));
+    c.args(args);
+    for p in paths {
+        c.arg(p);
+    }
+    c.output().unwrap()
+}
+
+fn ok(out: &Output) -> String {
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    text
+}
+
+#[test]
+fn train_resume_eval_and_export() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let run = dir.path().join("run");
+    ok(&speal(
+        &[
+            "synth",
+            "--setting",
+            "kitti",
+            "--split",
+            "train",
+            "--pairs",
+            "1",
+            "--seed",
+            "3",
+            "-o",
+        ],
+        &[&data],
+    ));
+    let train = |steps: &str, resume: bool| {
+        let mut args = vec![
+            "train",
+            "--preset",
+            "speal-tiny",
+            "--steps",
+            steps,
+            "--point-limit",
+            "2500",
+            "--quiet",
+            "--seed",
+            "9",
+        ];
+        if resume {
+            args.push("--resume");
+        }
+        let out = Command::new(env!("CARGO_BIN_EXE_speal"))
+            .args(&args)
+            .arg("--dataset")
+            .arg(&data)
+            .arg("--val")
+            .arg(&data)
+            .arg("--out")
+            .arg(&run)
+            .output()
+            .unwrap();
+        ok(&out)
+    };
+    let first = train("2", false);
+    assert!(first.contains("neighbour limits calibrated"), "{first}");
+    for f in [
+        "config.json",
+        "train.json",
+        "log.jsonl",
+        "checkpoint/weights.safetensors",
+        "checkpoint/adam_m.safetensors",
+        "checkpoint/state.json",
+        "best.safetensors",
+        "best.speal",
+    ] {
+        assert!(run.join(f).is_file(), "{f} missing");
+    }
+    train("3", true);
+    let log = std::fs::read_to_string(run.join("log.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let steps: Vec<u64> = lines
+        .iter()
+        .filter_map(|v| v["loss"].as_f64().and(v["step"].as_u64()))
+        .collect();
+    assert_eq!(steps, [1, 2, 3], "{log}");
+    assert!(
+        lines
+            .iter()
+            .any(|v| v["validation"] == true && v["rr"].is_number()),
+        "{log}"
+    );
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap())
+            .unwrap();
+    assert_eq!(state["step"], 3);
+
+    // The engine evaluates the best blob; the weights export back through the configuration.
+    let report = dir.path().join("eval.json");
+    ok(&speal(
+        &["eval", "--model"],
+        &[
+            &run.join("best.speal"),
+            Path::new("--dataset"),
+            &data,
+            Path::new("--json"),
+            &report,
+        ],
+    ));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(v["summary"]["pairs"], 1);
+    let blob = dir.path().join("exported.speal");
+    ok(&speal(
+        &["export", "--from"],
+        &[
+            &run.join("best.safetensors"),
+            Path::new("--config"),
+            &run.join("config.json"),
+            Path::new("-o"),
+            &blob,
+        ],
+    ));
+    assert!(std::fs::metadata(&blob).unwrap().len() > 1000);
+}
