@@ -33,18 +33,7 @@ fn subset(points: &[Point], n: usize, seed: u64) -> Vec<Point> {
 }
 
 fn gt() -> [[f64; 4]; 4] {
-    let bytes = std::fs::read(bench_data("gt.npy")).expect("bench gt");
-    let npy = npyz::NpyFile::new(&bytes[..]).expect("npy");
-    let v: Vec<f64> = match npy.dtype().descr().as_str() {
-        "'<f8'" => npy.into_vec::<f64>().expect("f64"),
-        _ => npy
-            .into_vec::<f32>()
-            .expect("f32")
-            .into_iter()
-            .map(f64::from)
-            .collect(),
-    };
-    std::array::from_fn(|i| std::array::from_fn(|k| v[i * 4 + k]))
+    speal_exporter::geometry::read_transform(&bench_data("gt.npy")).expect("bench gt")
 }
 
 fn bench(c: &mut Criterion) {

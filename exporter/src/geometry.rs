@@ -2,6 +2,8 @@
 //! into ref (`p_ref = R p_src + t`, the convention of every transform in the project), and the
 //! registration errors of facts §6.6.
 
+use std::path::Path;
+
 /// A rigid transform `[R t; 0 1]`, row-major, in f64.
 pub type Matrix4 = [[f64; 4]; 4];
 
@@ -100,6 +102,81 @@ pub fn axis_angle(axis: [f64; 3], angle: f64, t: [f64; 3]) -> Matrix4 {
         [z * x * v - y * s, z * y * v + x * s, c + z * z * v, t[2]],
         [0.0, 0.0, 0.0, 1.0],
     ]
+}
+
+/// Reads a 4×4 transform: a `.npy` (float32/float64, shape 4×4) or text with 16 numbers
+/// separated by whitespace and/or commas (`#` starts a comment).
+pub fn read_transform(path: &Path) -> Result<Matrix4, String> {
+    let p = path.display();
+    let bytes = std::fs::read(path).map_err(|e| format!("{p}: cannot read file: {e}"))?;
+    let values: Vec<f64> = if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("npy"))
+    {
+        read_npy_4x4(&bytes).map_err(|e| format!("{p}: malformed NPY transform: {e}"))?
+    } else {
+        let text = std::str::from_utf8(&bytes)
+            .map_err(|_| format!("{p}: transform file is not UTF-8 text"))?;
+        let mut v = Vec::new();
+        for line in text.lines() {
+            let line = line.split('#').next().unwrap_or("");
+            for tok in line.split(|c: char| c.is_whitespace() || c == ',') {
+                if tok.is_empty() {
+                    continue;
+                }
+                let x: f64 = tok
+                    .parse()
+                    .map_err(|_| format!("{p}: `{tok}` is not a number"))?;
+                v.push(x);
+            }
+        }
+        v
+    };
+    if values.len() != 16 {
+        return Err(format!(
+            "{p}: expected a 4×4 transform (16 numbers), found {} numbers",
+            values.len()
+        ));
+    }
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(format!("{p}: transform has a non-finite entry"));
+    }
+    let mut m = [[0.0; 4]; 4];
+    for (i, row) in m.iter_mut().enumerate() {
+        row.copy_from_slice(&values[i * 4..i * 4 + 4]);
+    }
+    Ok(m)
+}
+
+fn read_npy_4x4(bytes: &[u8]) -> Result<Vec<f64>, String> {
+    let npy = npyz::NpyFile::new(bytes).map_err(|e| e.to_string())?;
+    if npy.shape() != [4, 4] {
+        return Err(format!("shape {:?}, expected [4, 4]", npy.shape()));
+    }
+    let fortran = npy.order() == npyz::Order::Fortran;
+    let descr = npy.dtype().descr();
+    let mut v: Vec<f64> = match descr.as_str() {
+        "'<f8'" | "'>f8'" => npy.into_vec::<f64>().map_err(|e| e.to_string())?,
+        "'<f4'" | "'>f4'" => npy
+            .into_vec::<f32>()
+            .map_err(|e| e.to_string())?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        other => return Err(format!("dtype {other}, expected float32 or float64")),
+    };
+    if v.len() != 16 {
+        return Err(format!("{} values, expected 16", v.len()));
+    }
+    if fortran {
+        let c = v.clone();
+        for i in 0..4 {
+            for k in 0..4 {
+                v[i * 4 + k] = c[k * 4 + i];
+            }
+        }
+    }
+    Ok(v)
 }
 
 #[cfg(test)]

@@ -27,18 +27,7 @@ fn bench(name: &str) -> PathBuf {
 }
 
 fn gt() -> Matrix4 {
-    let bytes = std::fs::read(bench("gt.npy")).unwrap();
-    let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
-    let v: Vec<f64> = match npy.dtype().descr().as_str() {
-        "'<f8'" => npy.into_vec::<f64>().unwrap(),
-        _ => npy
-            .into_vec::<f32>()
-            .unwrap()
-            .into_iter()
-            .map(f64::from)
-            .collect(),
-    };
-    std::array::from_fn(|i| std::array::from_fn(|k| v[i * 4 + k]))
+    speal_exporter::geometry::read_transform(&bench("gt.npy")).expect("bench gt")
 }
 
 /// The points within `radius` of the sensor (the cloud's origin), at most `n`, chosen by a
