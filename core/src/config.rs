@@ -222,7 +222,8 @@ pub enum Preset {
     GeoTransformer3DMatchSmall,
     /// `SpealKittiSmall`: the reduced KITTI layout with a 16-point skeleton branch.
     SpealKittiSmall,
-    /// Compact SPEAL layout for LiDAR, trained on CPU (5 stages, init 32, hidden 64, N_s 32).
+    /// Compact SPEAL layout for LiDAR, trained on CPU (6 stages from 0.3 m, init 16, hidden 64,
+    /// N_s 16).
     SpealLidar,
     /// The GeoTransformer ablation of [`Preset::SpealLidar`] (N_s = 0).
     GeoTransformerLidar,
@@ -406,32 +407,40 @@ impl ModelConfig {
     }
 
     /// Compact SPEAL layout for LiDAR scans at 0.3 m voxels, sized to train on a CPU: the KITTI
-    /// pyramid (5 stages, superpoints on a 4.8 m grid, σ_d = τ = 4.8 m) at a quarter of its
-    /// widths in the backbone — init 32 (GroupNorm 16), fine 128, coarse 1024 — and a
-    /// transformer 1024 → 64 (4 heads) → 128, `[self, cross] × 3`, N_s 32 (MLP 128, 64; N_cs 32,
-    /// N_k 16), patches of 64 points. Neighbour limits are the KITTI preset's until calibrated
-    /// on training data (facts §1.7).
+    /// pyramid with a sixth stage, so that the superpoints lie on a 9.6 m grid (about 150 per
+    /// scan instead of 500: the transformer's pair terms cost a tenth), σ_d = σ^s_d = τ = 9.6 m
+    /// (the superpoint spacing, as KITTI's 4.8 m); backbone init 16 (GroupNorm 8), fine 128,
+    /// coarse 1024; transformer 1024 → 64 (4 heads) → 128, `[self, cross] × 3`; N_s 16 (MLP
+    /// 128, 64; N_cs 16, N_k 8: a stereo frustum of 3–20 m holds only 25–35 superpoints, and
+    /// SEM needs at least N_s); patches of 64 points on the 0.6 m fine level. Neighbour limits
+    /// are placeholders until calibrated on training data (facts §1.7).
     pub const fn speal_lidar() -> ModelConfig {
         let mut c = Self::speal_kitti();
-        c.backbone.init_dim = 32;
-        c.backbone.group_norm = 16;
+        c.backbone.num_stages = 6;
+        c.backbone.init_dim = 16;
+        c.backbone.group_norm = 8;
         c.backbone.output_dim = 128;
-        c.transformer.input_dim = 32 << 5;
+        c.backbone.neighbor_limits = limits([55, 52, 47, 43, 52, 52]);
+        c.transformer.input_dim = 16 << 6;
         c.transformer.hidden_dim = 64;
         c.transformer.output_dim = 128;
-        c.skeleton.num_skeleton = 32;
+        c.transformer.sigma_d = 9.6;
+        c.skeleton.sigma_d = 9.6;
+        c.skeleton.spectral_tau = 9.6;
+        c.skeleton.num_skeleton = 16;
         c.skeleton.mlp_hidden = [128, 64];
-        c.skeleton.num_correspondences = 32;
-        c.skeleton.num_kept = 16;
+        c.skeleton.num_correspondences = 16;
+        c.skeleton.num_kept = 8;
         c.matching.num_points_in_patch = 64;
         c
     }
 
-    /// The smallest SPEAL layout, for tests: [`ModelConfig::speal_lidar`]'s pyramid with init 8
-    /// (GroupNorm 4), fine 32, transformer 128 → 32 (2 heads) → 32, one self and one cross
-    /// block, N_s 8 (MLP 32, 16; N_cs 8, N_k 4), 128 superpoint correspondences, patches of 32.
+    /// The smallest SPEAL layout, for tests: the 5-stage KITTI pyramid (superpoints on a 4.8 m
+    /// grid) with init 8 (GroupNorm 4), fine 32, transformer 256 → 32 (2 heads) → 32, one self
+    /// and one cross block, N_s 8 (MLP 32, 16; N_cs 8, N_k 4), 128 superpoint
+    /// correspondences, patches of 32.
     pub const fn speal_tiny() -> ModelConfig {
-        let mut c = Self::speal_lidar();
+        let mut c = Self::speal_kitti();
         c.backbone.init_dim = 8;
         c.backbone.group_norm = 4;
         c.backbone.output_dim = 32;

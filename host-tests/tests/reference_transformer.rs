@@ -700,10 +700,15 @@ fn skeleton_blocks_match_naive_spec() {
             Some(&rs_naive),
         );
         worst = worst.max(max_err("self block 0", &values(&cloud.layers[0]), &y));
+        let rs_factored = model
+            .transformer
+            .skeleton_pairs(&cloud.tokens, n)
+            .unwrap()
+            .unwrap();
         let (_, e_ref) = layer0.forward_self(
             cloud.in_proj.clone(),
             &model.transformer.structure_embedding(&cloud.tokens),
-            Some(&rs),
+            Some(&rs_factored),
         );
         let e = e.unwrap();
         worst = worst.max(max_err("E′ of block 0", &values(&e_ref.unwrap()), &e));

@@ -32,8 +32,8 @@ pub struct TrainArgs {
     #[arg(long, value_name = "FILE.json")]
     config: Option<PathBuf>,
     /// Training set (a speal-dataset/1 folder, a KITTI odometry folder or 3DMatch fragments).
-    #[arg(long, value_name = "DIR")]
-    dataset: PathBuf,
+    #[arg(long, value_name = "DIR", required_unless_present = "pack")]
+    dataset: Option<PathBuf>,
     /// Validation set, registered with the engine once per epoch (RR, IR, RRE, RTE).
     #[arg(long, value_name = "DIR")]
     val: Option<PathBuf>,
@@ -76,6 +76,11 @@ pub struct TrainArgs {
     /// Validation pairs at most (default: all).
     #[arg(long, default_value_t = 0)]
     val_limit: usize,
+    /// Write a compact copy of RUN_DIR into DIR and exit: the checkpoint with f16 weights and
+    /// bf16 Adam moments, the best weights in f16, config.json, train.json and log.jsonl; DIR
+    /// is a run folder that --resume continues (from the rounded values).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["resume", "preset", "config"])]
+    pack: Option<PathBuf>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -115,18 +120,27 @@ pub fn run(a: TrainArgs) -> i32 {
 }
 
 fn run_inner(a: &TrainArgs) -> Result<i32, String> {
+    if let Some(dest) = &a.pack {
+        let bytes =
+            speal_trainer::train::checkpoint::pack(&a.out, dest).map_err(|e| e.to_string())?;
+        println!("{}: {:.1} MB", dest.display(), bytes as f64 / 1e6);
+        return Ok(0);
+    }
+    let Some(dataset) = &a.dataset else {
+        return Err("give --dataset DIR".into());
+    };
     let mut config = base_config(a)?;
     config
         .validate()
         .map_err(|e| format!("model configuration: {e}"))?;
-    let data = Dataset::open(&a.dataset).map_err(|e| e.to_string())?;
+    let data = Dataset::open(dataset).map_err(|e| e.to_string())?;
     let val = a
         .val
         .as_ref()
         .map(|v| Dataset::open(v).map_err(|e| e.to_string()))
         .transpose()?;
     if data.is_empty() {
-        return Err(format!("{}: no pairs to train on", a.dataset.display()));
+        return Err(format!("{}: no pairs to train on", dataset.display()));
     }
     let augmentation = (!a.no_augment).then_some(match data.setting.as_deref() {
         Some("3dmatch") => Augmentation::THREEDMATCH,

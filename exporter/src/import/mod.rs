@@ -176,7 +176,6 @@ pub fn read_checkpoint(path: &Path) -> Result<StateDict, ImportError> {
     }
 }
 
-/// Reads every tensor of a safetensors file as f32 (f32, f16, bf16 and f64 are accepted).
 /// Writes `state` as a safetensors file of f32 tensors under its keys (the official PyTorch
 /// names), so that `speal export --from FILE` and the official code can load it; `metadata`
 /// goes into the header's `__metadata__`. Written to a sibling temporary file first and renamed,
@@ -185,6 +184,27 @@ pub fn write_safetensors(
     state: &StateDict,
     metadata: Option<std::collections::HashMap<String, String>>,
     path: &Path,
+) -> Result<(), ImportError> {
+    write_safetensors_as(state, metadata, path, Storage::F32)
+}
+
+/// The element type a safetensors file is written in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Storage {
+    /// f32, exact.
+    F32,
+    /// IEEE half precision (weights: 11 significant bits, magnitudes up to 65504).
+    F16,
+    /// bfloat16 (f32's range, 8 significant bits: Adam's moments).
+    BF16,
+}
+
+/// [`write_safetensors`] in the element type `storage` (values rounded to nearest).
+pub fn write_safetensors_as(
+    state: &StateDict,
+    metadata: Option<std::collections::HashMap<String, String>>,
+    path: &Path,
+    storage: Storage,
 ) -> Result<(), ImportError> {
     use safetensors::{Dtype, tensor::TensorView};
     let p = path.display().to_string();
@@ -196,13 +216,30 @@ pub fn write_safetensors(
         .tensors
         .iter()
         .map(|(k, t)| {
-            let b = t.values.iter().flat_map(|v| v.to_le_bytes()).collect();
+            let b = match storage {
+                Storage::F32 => t.values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                Storage::F16 => t
+                    .values
+                    .iter()
+                    .flat_map(|&v| half::f16::from_f32(v).to_le_bytes())
+                    .collect(),
+                Storage::BF16 => t
+                    .values
+                    .iter()
+                    .flat_map(|&v| half::bf16::from_f32(v).to_le_bytes())
+                    .collect(),
+            };
             (k, b, t.shape.as_slice())
         })
         .collect();
     let mut views = Vec::with_capacity(bytes.len());
     for (k, b, shape) in &bytes {
-        let view = TensorView::new(Dtype::F32, shape.to_vec(), b)
+        let dtype = match storage {
+            Storage::F32 => Dtype::F32,
+            Storage::F16 => Dtype::F16,
+            Storage::BF16 => Dtype::BF16,
+        };
+        let view = TensorView::new(dtype, shape.to_vec(), b)
             .map_err(|e| format(format!("tensor {k}: {e}")))?;
         views.push((k.as_str(), view));
     }
@@ -214,6 +251,7 @@ pub fn write_safetensors(
     std::fs::rename(&tmp, path).map_err(io)
 }
 
+/// Reads every tensor of a safetensors file as f32 (f32, f16, bf16 and f64 are accepted).
 pub fn read_safetensors(path: &Path) -> Result<StateDict, ImportError> {
     use safetensors::{Dtype, SafeTensors};
     let p = path.display().to_string();

@@ -1,7 +1,7 @@
 //! Times the phases of one training step of the reference model on the bench pair (spec §5,
 //! facts §6): pyramid, backbone, SEM + transformer, patch gather + optimal transport on
 //! random patch pairs, a scalar loss over all outputs and the backward pass, on the autodiff
-//! device, for `speal-lidar` (N_s = 32) and `geotransformer-lidar` (N_s = 0).
+//! device, for `speal-lidar` (N_s = 16) and `geotransformer-lidar` (N_s = 0).
 //!
 //! `cargo run --release -p speal-trainer --example step_profile -- [DIR] [POINTS] [STEPS] [OT]`
 //! (DIR holds `ref.npy` and `src.npy`; default the bench pair of the shared data, 8 000 points
@@ -24,8 +24,8 @@ use speal_trainer::reference::registration::{
 };
 use speal_trainer::reference::{Reference, autodiff_device};
 
-/// Pairs of patches in the point matching loss: 128 superpoint + 32 skeletal ground truth.
-const PATCH_PAIRS: usize = 160;
+/// Pairs of patches in the point matching loss: 128 superpoint + 16 skeletal ground truth.
+const PATCH_PAIRS: usize = 144;
 
 fn random_subset(points: Vec<Point>, keep: usize, rng: &mut SplitMix64) -> Vec<Point> {
     let mut points = points;

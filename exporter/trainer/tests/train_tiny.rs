@@ -224,8 +224,10 @@ fn rre_rte(out: &[[f32; 4]; 4], gt: &Matrix4) -> (f64, f64) {
 /// The tiny layout overfits one pair: the registration losses fall at least tenfold, and the
 /// core engine then registers the pair with the trained blob within 1°.
 ///
-/// Not yet met: at about 1 s per step the 160 steps this test can afford lower the circle and
-/// point matching losses by well under 10× (the trainer issue's open criterion); run it with
+/// Not yet met: the 160 steps this test can afford lower the circle and point matching losses
+/// about 2×, and even 500 steps (lr 2e-3) only 3.3× (3.22 → 0.97 over the first and last ten
+/// steps, a plateau near 0.85–1.1 from step 340 on), so the criterion is not a matter of steps
+/// alone (the trainer issue's open criterion); run it with
 /// `cargo test --release -p speal-trainer --test train_tiny -- --ignored --nocapture`.
 #[test]
 #[ignore = "the overfit criterion is not met yet within the steps a test can afford"]

@@ -75,6 +75,56 @@ impl EmbeddingProjections {
     }
 }
 
+/// A mean-reduced structure embedding in factored form (spec §3.2): the encodings
+/// `PE(ρ_ij)` and `mean_m PE(θ_ijm)` `[L, L, d]`, which are constants (no gradient reaches
+/// them), and the projections, so that `r_ij = proj_d(PE(ρ_ij)) + proj_a(mean_m PE(θ_ijm))`
+/// (the bias of both inside) need not be materialised: an attention layer folds its own
+/// projection and these two into its queries, and E′ into its attention weights.
+#[derive(Debug, Clone)]
+pub struct FactoredEmbedding {
+    /// `PE(ρ_ij)` `[L, L, d]`.
+    pub pe_d: Tensor<3>,
+    /// `mean_m PE(θ_ijm)` `[L, L, d]`.
+    pub pe_a: Tensor<3>,
+    /// `proj_d` and `proj_a`.
+    pub proj: EmbeddingProjections,
+}
+
+impl FactoredEmbedding {
+    /// Encodes `dist` (`L·L`) and `angles` (`L·L·k`, pair-major) for `proj`.
+    pub(crate) fn encode(
+        proj: &EmbeddingProjections,
+        l: usize,
+        dist: Vec<f32>,
+        (angles, k): (Vec<f32>, usize),
+        div_term: &Tensor<1>,
+    ) -> Self {
+        let device = div_term.device();
+        let upload = |v: Vec<f32>| {
+            let n = v.len();
+            Tensor::<1>::from_data(TensorData::new(v, [n]), &device)
+        };
+        let pe_d = sinusoidal(upload(dist), div_term);
+        let [_, d] = pe_d.dims();
+        let pe_a = sinusoidal(upload(angles), div_term)
+            .reshape([l * l, k, d])
+            .mean_dim(1);
+        FactoredEmbedding {
+            pe_d: pe_d.reshape([l, l, d]),
+            pe_a: pe_a.reshape([l, l, d]),
+            proj: proj.clone(),
+        }
+    }
+
+    /// The literal embedding `r` `[L, L, d]`.
+    pub fn materialise(&self) -> Tensor<3> {
+        let [l, m, d] = self.pe_d.dims();
+        let flat = |t: &Tensor<3>| t.clone().reshape([l * m, d]);
+        (self.proj.proj_d.forward(flat(&self.pe_d)) + self.proj.proj_a.forward(flat(&self.pe_a)))
+            .reshape([l, m, d])
+    }
+}
+
 /// Geometric scalars of r^p over `points` (facts §4.2): `ρ_ij = D_ij / σ_d` with the expanded
 /// distance (`L·L`), and `θ_ijm = α_ijm · factor_a` over the `k` angular neighbours of `i`
 /// (`L·L·k`, index `(i·L + j)·k + m`). Errors when there are fewer than `k + 1` points.

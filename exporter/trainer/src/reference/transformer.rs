@@ -12,7 +12,7 @@ use speal_core::config::{BlockKind, Reduction};
 use speal_core::model::schema::Scope;
 
 use super::blocks::{LayerNorm, Linear};
-use super::embedding::{self, EmbeddingProjections, Reduce};
+use super::embedding::{self, EmbeddingProjections, FactoredEmbedding, Reduce};
 use super::sem::{Sem, SemOutput};
 use super::{Loader, ReferenceError, Result};
 use speal_exporter::import::StateDict;
@@ -62,6 +62,7 @@ fn merge_heads(x: Tensor<3>) -> Tensor<2> {
 }
 
 /// `[L, M, d]` → `[H, L, M, d_h]`.
+#[cfg(test)]
 fn split_pair_heads(e: Tensor<3>, h: usize) -> Tensor<4> {
     let [l, m, d] = e.dims();
     e.reshape([l, m, h, d / h]).permute([2, 0, 1, 3])
@@ -93,11 +94,53 @@ fn pair_scores(q: &Tensor<3>, e: Tensor<4>) -> Tensor<3> {
 /// `(W_hᵀ q_hi) · r_ij + q_hi · b_h`, which is `H·d` multiply-adds per pair instead of `d²`
 /// and never materialises the projected `[H, L, M, d_h]` tensor (nor its gradient).
 fn projected_pair_scores(q: &Tensor<3>, lin: &Linear, r: &Tensor<3>) -> Tensor<3> {
+    folded_pair_scores(q, lin.weight.val(), Some(lin.bias.val()), r)
+}
+
+/// [`projected_pair_scores`] for a weight `w` `[H·d_h, d]` and an optional bias `[H·d_h]`.
+fn folded_pair_scores(
+    q: &Tensor<3>,
+    w: Tensor<2>,
+    b: Option<Tensor<1>>,
+    r: &Tensor<3>,
+) -> Tensor<3> {
     let [h, _, dh] = q.dims();
     let [_, _, d] = r.dims();
-    let qw = q.clone().matmul(lin.weight.val().reshape([h, dh, d]));
-    let qb = q.clone().matmul(lin.bias.val().reshape([h, dh, 1]));
-    r.clone().matmul(qw.permute([1, 2, 0])).permute([2, 0, 1]) + qb
+    let qw = q.clone().matmul(w.reshape([h, dh, d]));
+    let scores = r.clone().matmul(qw.permute([1, 2, 0])).permute([2, 0, 1]);
+    match b {
+        Some(b) => scores + q.clone().matmul(b.reshape([h, dh, 1])),
+        None => scores,
+    }
+}
+
+/// `q_hi · (W_s r^s_ij + b_s)_h` → `[H, L, L]` with r^s in factored form (spec §3.3): `W_s`
+/// composes with `proj_d` and `proj_a` into two d × d weights, so the pair work is two
+/// `H·d` dot products per pair on constant encodings.
+fn skeleton_pair_scores(q: &Tensor<3>, proj_s: &Linear, rs: &FactoredEmbedding) -> Tensor<3> {
+    let (pd, pa) = (&rs.proj.proj_d, &rs.proj.proj_a);
+    let ws = proj_s.weight.val();
+    let [d, _] = ws.dims();
+    let wd = ws.clone().matmul(pd.weight.val());
+    let wa = ws.clone().matmul(pa.weight.val());
+    let inner = (pd.bias.val() + pa.bias.val()).reshape([d, 1]);
+    let b = ws.matmul(inner).reshape([d]) + proj_s.bias.val();
+    folded_pair_scores(q, wd, Some(b), &rs.pe_d) + folded_pair_scores(q, wa, None, &rs.pe_a)
+}
+
+/// E′_hi = Σ_j a_hij (r^s_ij)_h (spec §3.3) from attention `a` `[H, L, L]` (rows summing to 1)
+/// and r^s in factored form: the attention averages the constant encodings, which the head's
+/// rows of `proj_d` and `proj_a` then project, and the rows' unit sum carries the biases.
+fn skeleton_e_prime(a: &Tensor<3>, rs: &FactoredEmbedding) -> Tensor<2> {
+    let [h, _, _] = a.dims();
+    let per_head = |pe: &Tensor<3>, lin: &Linear| {
+        let [d, _] = lin.weight.dims();
+        let mixed = a.clone().swap_dims(0, 1).matmul(pe.clone()).swap_dims(0, 1);
+        mixed.matmul(lin.weight.val().reshape([h, d / h, d]).swap_dims(1, 2))
+    };
+    let (pd, pa) = (&rs.proj.proj_d, &rs.proj.proj_a);
+    let e = merge_heads(per_head(&rs.pe_d, pd) + per_head(&rs.pe_a, pa));
+    e + (pd.bias.val() + pa.bias.val()).unsqueeze::<2>()
 }
 
 impl AttentionLayer {
@@ -190,10 +233,10 @@ impl AttentionLayer {
         &self,
         x: Tensor<2>,
         rp: &Tensor<3>,
-        rs: Option<&Tensor<3>>,
+        rs: Option<&FactoredEmbedding>,
     ) -> (Tensor<2>, Option<Tensor<2>>) {
         let h = self.num_heads;
-        let [l, d] = x.dims();
+        let [_, d] = x.dims();
         let dh = d / h;
         let q = split_heads(self.proj_q.forward(x.clone()), h);
         let k = split_heads(self.proj_k.forward(x.clone()), h);
@@ -203,15 +246,12 @@ impl AttentionLayer {
             scores = scores + projected_pair_scores(&q, proj_p, rp);
         }
         if let (Some(proj_s), Some(rs)) = (&self.proj_s, rs) {
-            scores = scores + projected_pair_scores(&q, proj_s, rs);
+            scores = scores + skeleton_pair_scores(&q, proj_s, rs);
         }
         let a = softmax(scores.div_scalar((dh as f64).sqrt()), 2);
         let o = merge_heads(a.clone().matmul(v));
         // E′_i = Σ_j a_hij r^s_ij per head, with r^s before proj_s (spec §3.3).
-        let e = rs.map(|rs| {
-            let r = split_pair_heads(rs.clone(), h);
-            merge_heads(a.reshape([h, l, 1, l]).matmul(r).reshape([h, l, dh]))
-        });
+        let e = rs.map(|rs| skeleton_e_prime(&a, rs));
         (self.finish(o, x), e)
     }
 
@@ -283,7 +323,7 @@ pub struct CloudTokens {
 struct CloudState {
     x: Tensor<2>,
     rp: Tensor<3>,
-    rs: Option<Tensor<3>>,
+    rs: Option<FactoredEmbedding>,
     /// E′ of the most recent self layer.
     e: Option<Tensor<2>>,
 }
@@ -383,12 +423,22 @@ impl Transformer {
     }
 
     /// The skeleton-aware embedding r^s `[L, L, d]` (spec §3.2) of tokens `[P̂; S]` whose first
-    /// `n` are superpoints; `None` without the skeleton branch.
+    /// `n` are superpoints, materialised; `None` without the skeleton branch.
     pub fn skeleton_structure_embedding(
         &self,
         tokens: &[[f32; 3]],
         n: usize,
     ) -> Result<Option<Tensor<3>>> {
+        Ok(self.skeleton_pairs(tokens, n)?.map(|rs| rs.materialise()))
+    }
+
+    /// r^s (spec §3.2) in the factored form the self layers use; `None` without the skeleton
+    /// branch.
+    pub fn skeleton_pairs(
+        &self,
+        tokens: &[[f32; 3]],
+        n: usize,
+    ) -> Result<Option<FactoredEmbedding>> {
         let Some(proj) = &self.skeleton_embedding else {
             return Ok(None);
         };
@@ -399,11 +449,11 @@ impl Transformer {
             self.skeleton_sigma_d,
             self.skeleton_sigma_a,
         )?;
-        Ok(Some(proj.embed(
+        Ok(Some(FactoredEmbedding::encode(
+            proj,
             tokens.len(),
             dist,
             (angles, self.k_s),
-            Reduce::Mean,
             &self.div_term,
         )))
     }
@@ -423,7 +473,7 @@ impl Transformer {
             states.push(CloudState {
                 x,
                 rp: self.try_structure_embedding(tokens)?,
-                rs: self.skeleton_structure_embedding(tokens, n)?,
+                rs: self.skeleton_pairs(tokens, n)?,
                 e: None,
             });
         }
@@ -622,9 +672,13 @@ mod tests {
     use burn::tensor::{Distribution, Tensor};
 
     use super::super::blocks::Linear;
+    use super::super::embedding::FactoredEmbedding;
     use super::super::embedding::{EmbeddingProjections, Reduce};
     use super::super::plain_device;
-    use super::{pair_linear, pair_scores, projected_pair_scores, split_pair_heads};
+    use super::{
+        merge_heads, pair_linear, pair_scores, projected_pair_scores, skeleton_e_prime,
+        skeleton_pair_scores, split_pair_heads,
+    };
 
     fn random<const D: usize>(shape: [usize; D]) -> Tensor<D> {
         Tensor::random(shape, Distribution::Uniform(-1.0, 1.0), &plain_device())
@@ -683,5 +737,46 @@ mod tests {
         let (err, scale) = max_abs_diff(folded.reshape([l * l, d]), literal);
         assert!(scale > 0.5, "degenerate problem");
         assert!(err <= 1e-5 * scale, "max |Δ| = {err} at scale {scale}");
+    }
+
+    /// The factored r^s terms of a self layer (its scores through `proj_s`, and E′) equal the
+    /// literal ones computed on the materialised r^s.
+    #[test]
+    fn factored_skeleton_terms_match_the_literal_embedding() {
+        let (h, l, d) = (4, 21, 32);
+        let rs = FactoredEmbedding {
+            pe_d: random([l, l, d]),
+            pe_a: random([l, l, d]),
+            proj: EmbeddingProjections {
+                proj_d: linear(d),
+                proj_a: linear(d),
+            },
+        };
+        let proj_s = linear(d);
+        let q = random([h, l, d / h]);
+        let literal_r = rs.materialise();
+        let literal = pair_scores(
+            &q,
+            split_pair_heads(pair_linear(&proj_s, literal_r.clone()), h),
+        );
+        let (err, scale) = max_abs_diff(skeleton_pair_scores(&q, &proj_s, &rs), literal);
+        assert!(scale > 0.5, "degenerate problem");
+        assert!(
+            err <= 1e-5 * scale,
+            "scores: max |Δ| = {err} at scale {scale}"
+        );
+
+        let a = burn::tensor::activation::softmax(random([h, l, l]).mul_scalar(3.0), 2);
+        let r = split_pair_heads(literal_r, h);
+        let literal_e =
+            merge_heads(
+                a.clone()
+                    .reshape([h, l, 1, l])
+                    .matmul(r)
+                    .reshape([h, l, d / h]),
+            );
+        let (err, scale) = max_abs_diff(skeleton_e_prime(&a, &rs), literal_e);
+        assert!(scale > 0.5, "degenerate problem");
+        assert!(err <= 1e-5 * scale, "E′: max |Δ| = {err} at scale {scale}");
     }
 }

@@ -19,7 +19,7 @@
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use speal_exporter::import::{StateDict, read_safetensors, write_safetensors};
+use speal_exporter::import::{StateDict, Storage, read_safetensors, write_safetensors_as};
 
 use super::adam::AdamState;
 
@@ -90,8 +90,13 @@ pub fn folder(run: &Path) -> PathBuf {
     run.join("checkpoint")
 }
 
-/// Writes `ckpt` into `run`'s checkpoint folder (atomically, see the module docs).
+/// Writes `ckpt` into `run`'s checkpoint folder (atomically, see the module docs), in f32.
 pub fn save(run: &Path, ckpt: &Checkpoint) -> Result<(), CheckpointError> {
+    save_as(run, ckpt, [Storage::F32; 2])
+}
+
+/// [`save`] with the weights in `storage[0]` and Adam's moments in `storage[1]`.
+fn save_as(run: &Path, ckpt: &Checkpoint, storage: [Storage; 2]) -> Result<(), CheckpointError> {
     let dir = folder(run);
     let partial = run.join("checkpoint.partial");
     let old = run.join("checkpoint.old");
@@ -99,13 +104,13 @@ pub fn save(run: &Path, ckpt: &Checkpoint) -> Result<(), CheckpointError> {
         std::fs::remove_dir_all(&partial).map_err(|e| file_error(&partial, e))?;
     }
     std::fs::create_dir_all(&partial).map_err(|e| file_error(&partial, e))?;
-    let st = |name: &str, s: &StateDict| {
+    let st = |name: &str, s: &StateDict, storage| {
         let path = partial.join(name);
-        write_safetensors(s, None, &path).map_err(|e| file_error(&path, e))
+        write_safetensors_as(s, None, &path, storage).map_err(|e| file_error(&path, e))
     };
-    st("weights.safetensors", &ckpt.weights)?;
-    st("adam_m.safetensors", &ckpt.adam.m)?;
-    st("adam_v.safetensors", &ckpt.adam.v)?;
+    st("weights.safetensors", &ckpt.weights, storage[0])?;
+    st("adam_m.safetensors", &ckpt.adam.m, storage[1])?;
+    st("adam_v.safetensors", &ckpt.adam.v, storage[1])?;
     let state = partial.join("state.json");
     let text = serde_json::to_string_pretty(&ckpt.state).map_err(|e| file_error(&state, e))?;
     std::fs::write(&state, text).map_err(|e| file_error(&state, e))?;
@@ -120,6 +125,45 @@ pub fn save(run: &Path, ckpt: &Checkpoint) -> Result<(), CheckpointError> {
         std::fs::remove_dir_all(&old).map_err(|e| file_error(&old, e))?;
     }
     Ok(())
+}
+
+/// The files of a run folder that [`pack`] copies as they are.
+const RUN_FILES: [&str; 3] = ["config.json", "train.json", "log.jsonl"];
+
+/// Writes a compact copy of `run` into `dest`, itself a run folder that `--resume` continues:
+/// the checkpoint with f16 weights and bf16 Adam moments (a third of the f32 size; the resumed
+/// run starts from the rounded values, so it is not bit-identical to an uninterrupted one),
+/// the best weights in f16 when there are any, and the configuration, options and log as they
+/// are. Returns the bytes written.
+pub fn pack(run: &Path, dest: &Path) -> Result<u64, CheckpointError> {
+    let ckpt = load(run)?;
+    std::fs::create_dir_all(dest).map_err(|e| file_error(dest, e))?;
+    save_as(dest, &ckpt, [Storage::F16, Storage::BF16])?;
+    for name in RUN_FILES {
+        let (from, to) = (run.join(name), dest.join(name));
+        std::fs::copy(&from, &to).map_err(|e| file_error(&from, e))?;
+    }
+    let best = run.join("best.safetensors");
+    if best.is_file() {
+        let weights = read_safetensors(&best).map_err(|e| file_error(&best, e))?;
+        let to = dest.join("best.safetensors");
+        write_safetensors_as(&weights, None, &to, Storage::F16).map_err(|e| file_error(&to, e))?;
+    }
+    let mut bytes = 0;
+    let mut count = |dir: &Path| -> Result<(), CheckpointError> {
+        for entry in std::fs::read_dir(dir).map_err(|e| file_error(dir, e))? {
+            let meta = entry
+                .and_then(|e| e.metadata())
+                .map_err(|e| file_error(dir, e))?;
+            if meta.is_file() {
+                bytes += meta.len();
+            }
+        }
+        Ok(())
+    };
+    count(dest)?;
+    count(&folder(dest))?;
+    Ok(bytes)
 }
 
 /// Reads `run`'s checkpoint (or the previous one when an interrupted save left only that).
@@ -159,6 +203,20 @@ mod tests {
     use super::*;
     use speal_exporter::import::TensorData;
 
+    /// A checkpoint whose weights and both moments are `w`.
+    fn checkpoint_of(w: StateDict, state: RunState) -> Checkpoint {
+        let adam = AdamState {
+            steps: state.adam_steps,
+            m: w.clone(),
+            v: w.clone(),
+        };
+        Checkpoint {
+            weights: w,
+            adam,
+            state,
+        }
+    }
+
     #[test]
     fn save_and_load_round_trip_exactly() {
         let run = tempfile::tempdir().unwrap();
@@ -177,16 +235,9 @@ mod tests {
                 values: vec![1.25],
             },
         );
-        let mut adam = AdamState {
-            steps: 7,
-            ..Default::default()
-        };
-        adam.m = w.clone();
-        adam.v = w.clone();
-        let ckpt = Checkpoint {
-            weights: w,
-            adam,
-            state: RunState {
+        let ckpt = checkpoint_of(
+            w,
+            RunState {
                 step: 9,
                 adam_steps: 7,
                 best: Some(Best {
@@ -196,7 +247,7 @@ mod tests {
                 }),
                 elapsed_s: 12.0,
             },
-        };
+        );
         assert!(load(run.path()).is_err());
         save(run.path(), &ckpt).unwrap();
         save(run.path(), &ckpt).unwrap();
@@ -213,5 +264,75 @@ mod tests {
         // An interrupted swap: only the old folder is left.
         std::fs::rename(folder(run.path()), run.path().join("checkpoint.old")).unwrap();
         assert_eq!(load(run.path()).unwrap(), ckpt);
+    }
+
+    #[test]
+    fn pack_writes_a_resumable_compact_run() {
+        let run = tempfile::tempdir().unwrap();
+        let dest = tempfile::tempdir().unwrap();
+        let values: Vec<f32> = (0..64).map(|i| (i as f32 - 30.0) * 0.013).collect();
+        let mut w = StateDict::default();
+        w.tensors.insert(
+            "a.weight".into(),
+            TensorData {
+                shape: vec![8, 8],
+                values: values.clone(),
+            },
+        );
+        let ckpt = checkpoint_of(
+            w,
+            RunState {
+                step: 4,
+                adam_steps: 3,
+                best: None,
+                elapsed_s: 1.0,
+            },
+        );
+        save(run.path(), &ckpt).unwrap();
+        for name in RUN_FILES {
+            std::fs::write(run.path().join(name), name).unwrap();
+        }
+        let bytes = pack(run.path(), dest.path()).unwrap();
+        let size =
+            |run: &Path, name: &str| std::fs::metadata(folder(run).join(name)).unwrap().len();
+        let counted: u64 = ["weights", "adam_m", "adam_v"]
+            .iter()
+            .map(|n| size(dest.path(), &format!("{n}.safetensors")))
+            .sum();
+        assert!(
+            bytes > counted,
+            "{bytes} bytes reported, the tensors alone take {counted}"
+        );
+        // Two bytes per value instead of four (the headers differ by their 8-byte padding).
+        for name in [
+            "weights.safetensors",
+            "adam_m.safetensors",
+            "adam_v.safetensors",
+        ] {
+            let (full, packed) = (size(run.path(), name), size(dest.path(), name));
+            assert!(
+                packed + 2 * 64 <= full + 8,
+                "{name}: {packed} bytes packed, {full} in f32"
+            );
+        }
+        let back = load(dest.path()).unwrap();
+        assert_eq!(back.state, ckpt.state);
+        assert_eq!(back.adam.steps, 3);
+        let close = |got: &[f32], rel: f32| {
+            got.iter()
+                .zip(&values)
+                .all(|(g, v)| (g - v).abs() <= rel * v.abs() + 1e-30)
+        };
+        assert!(close(
+            &back.weights.tensors["a.weight"].values,
+            1.0 / 2048.0
+        ));
+        assert!(close(&back.adam.v.tensors["a.weight"].values, 1.0 / 256.0));
+        for name in RUN_FILES {
+            assert_eq!(
+                std::fs::read_to_string(dest.path().join(name)).unwrap(),
+                name
+            );
+        }
     }
 }

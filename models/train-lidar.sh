@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# Trains, or resumes, the LiDAR models on the synthetic KITTI-like and cross-source training
+# sets: `speal-lidar` (run `speal`) and its GeoTransformer ablation
+# `geotransformer-lidar` (run `geo`), same data, options and seed.
+#
+#   models/train-lidar.sh data                 generate the data into $DATA (deterministic)
+#   models/train-lidar.sh speal|geo [--resume] train in $RUNS/<run> (one thread each: run both)
+#   models/train-lidar.sh pack speal|geo       a compact copy of the run (f16 weights, bf16 Adam
+#                                              moments, log) into models/runs/, to commit
+#   models/train-lidar.sh unpack speal|geo     the reverse, before a --resume on a new machine
+#
+# Stop a run with SIGINT (kill -INT): it writes its checkpoint and exits with code 130.
+set -euo pipefail
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+DATA=${DATA:-$ROOT/target/lidar/data}
+RUNS=${RUNS:-$ROOT/target/lidar/runs}
+SPEAL=${SPEAL:-$ROOT/target/release/speal}
+
+# glibc keeps freed memory for reuse (about a third of a step otherwise goes to page faults).
+export GLIBC_TUNABLES=glibc.malloc.mmap_threshold=4294967295:glibc.malloc.trim_threshold=68719476736:glibc.malloc.top_pad=1073741824
+export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-1}
+
+preset() {
+    case $1 in
+    speal) echo speal-lidar ;;
+    geo) echo geotransformer-lidar ;;
+    *) echo "unknown run $1 (speal or geo)" >&2; exit 2 ;;
+    esac
+}
+
+case ${1:-} in
+data)
+    for split in train val; do
+        pairs=300; [ $split = val ] && pairs=12
+        for setting in kitti kitti-cs; do
+            "$SPEAL" synth --setting $setting --split $split --pairs $pairs --seed 0 -o "$DATA/$split/$setting"
+        done
+        # One manifest over both settings, alternating pairs of the two.
+        python3 - "$DATA/$split" <<'PY'
+import json, sys
+root = sys.argv[1]
+lists = []
+for setting in ["kitti", "kitti-cs"]:
+    m = json.load(open(f"{root}/{setting}/manifest.json"))
+    rows = []
+    for p in m["pairs"]:
+        q = dict(p)
+        q.update(id=f"{setting}-{p['id']}", ref=f"{setting}/{p['ref']}", src=f"{setting}/{p['src']}", setting=setting)
+        rows.append(q)
+    lists.append(rows)
+pairs = [x for ab in zip(*lists) for x in ab]
+json.dump({"format": "speal-dataset/1", "setting": "kitti",
+           "thresholds": {"rre_deg": 5.0, "rte_m": 2.0}, "pairs": pairs},
+          open(f"{root}/manifest.json", "w"), indent=1)
+PY
+    done
+    ;;
+speal | geo)
+    run=$1; shift
+    exec "$SPEAL" train --preset "$(preset $run)" --dataset "$DATA/train" --val "$DATA/val" \
+        --out "$RUNS/$run" --steps 100000 --point-limit 12000 --lr 1e-4 --decay-epochs 4 \
+        --checkpoint-minutes 10 --val-every 500 --val-limit 24 --quiet "$@"
+    ;;
+pack)
+    run=$2; preset "$run" >/dev/null
+    rm -rf "$ROOT/models/runs/$run"
+    "$SPEAL" train --out "$RUNS/$run" --pack "$ROOT/models/runs/$run"
+    ;;
+unpack)
+    run=$2; preset "$run" >/dev/null
+    mkdir -p "$RUNS/$run"
+    cp -r "$ROOT/models/runs/$run"/. "$RUNS/$run/"
+    ;;
+*)
+    sed -n '2,13p' "$0"; exit 2 ;;
+esac
