@@ -1,7 +1,8 @@
 //! `speal`: register point clouds, inspect and export models.
 //!
-//! Exit codes: 0 success, 1 failure (message on stderr), 2 usage error, 3 not yet implemented
-//! (including `register` without `--model`: there is no embedded default model yet).
+//! Exit codes: 0 success, 1 failure (message on stderr), 2 usage error, 3 not available in this
+//! build (`register` without `--model` in a build that embeds no default model, `train` without
+//! the `train` feature).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -115,11 +116,11 @@ struct InfoArgs {
     after_help = "The workspace is sized for the larger cloud at every pyramid level \
 (Capacity::for_points(max(n_ref, n_src))), a safe choice on a host with ample memory.\n\
 Clouds: .ply, .pcd, .las, .laz, KITTI .bin, .npy, .xyz, .txt. Exit codes: 0 success, \
-1 failure, 2 usage error, 3 no default model yet (pass --model)."
+1 failure, 2 usage error, 3 no --model and this build embeds no default model."
 )]
 struct RegisterArgs {
-    /// Model blob. There is no embedded trained default model yet, so this is required in
-    /// practice (without it the command exits with code 3).
+    /// Model blob; default: the model embedded in this build (models/default/ at build time;
+    /// exit code 3 when the build has none).
     #[arg(long, value_name = "MODEL.speal")]
     model: Option<PathBuf>,
     /// Source cloud, mapped into the reference frame by the printed transform.
@@ -217,6 +218,21 @@ const EXIT_FAILURE: u8 = 1;
 const EXIT_USAGE: u8 = 2;
 const EXIT_NOT_IMPLEMENTED: u8 = 3;
 
+/// File name of the default model under `models/default/`.
+const DEFAULT_MODEL_FILE: &str = "speal-lidar.speal";
+/// How reports name the embedded default model.
+pub const DEFAULT_MODEL_NAME: &str = "embedded default model (speal-lidar)";
+
+/// The default model, embedded when `models/default/speal-lidar.speal` existed at build time
+/// (`build.rs`); `speal register` uses it without `--model`.
+#[cfg(speal_default_model)]
+static DEFAULT_MODEL: Option<&[u8]> = Some(speal_core::include_blob!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../models/default/speal-lidar.speal"
+)));
+#[cfg(not(speal_default_model))]
+static DEFAULT_MODEL: Option<&[u8]> = None;
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
@@ -294,12 +310,17 @@ fn run_eval(a: EvalArgs) -> ExitCode {
 }
 
 fn run_register(a: RegisterArgs) -> ExitCode {
-    let Some(model) = a.model.as_deref() else {
-        eprintln!(
-            "speal register: no default model: an embedded trained default model is not yet \
-             implemented; pass --model MODEL.speal (a blob from `speal export`)"
-        );
-        return ExitCode::from(EXIT_NOT_IMPLEMENTED);
+    let model = match (a.model.as_deref(), DEFAULT_MODEL) {
+        (Some(path), _) => register::ModelSource::File(path),
+        (None, Some(bytes)) => register::ModelSource::Embedded(bytes),
+        (None, None) => {
+            eprintln!(
+                "speal register: this build embeds no default model (models/default/{DEFAULT_MODEL_FILE} \
+                 was absent when it was built); pass --model MODEL.speal (a blob from `speal \
+                 export` or `speal train`)"
+            );
+            return ExitCode::from(EXIT_NOT_IMPLEMENTED);
+        }
     };
     let req = register::Request {
         model,

@@ -26,10 +26,29 @@ fn fail<T>(msg: impl Into<String>) -> Res<T> {
     Err(Failure(msg.into()))
 }
 
+/// Where the model comes from.
+#[derive(Clone, Copy)]
+pub enum ModelSource<'a> {
+    /// A blob file (`--model`).
+    File(&'a Path),
+    /// The blob embedded in this build (the default model).
+    Embedded(&'static [u8]),
+}
+
+impl ModelSource<'_> {
+    /// How messages and the JSON report name the model.
+    fn name(&self) -> String {
+        match self {
+            ModelSource::File(p) => p.display().to_string(),
+            ModelSource::Embedded(_) => crate::DEFAULT_MODEL_NAME.to_string(),
+        }
+    }
+}
+
 /// What the command was asked to do.
 pub struct Request<'a> {
     /// Model blob.
-    pub model: &'a Path,
+    pub model: ModelSource<'a>,
     /// Source cloud (mapped into the reference frame).
     pub src: &'a Path,
     /// Reference cloud.
@@ -68,10 +87,17 @@ fn load_cloud(path: &Path) -> Res<Vec<Point>> {
 /// Runs the command; the report goes to stdout.
 pub fn run(req: &Request<'_>) -> Res<()> {
     let t_load = Instant::now();
-    let mp = req.model.display();
-    let blob = AlignedBytes::read(req.model)
-        .map_err(|e| Failure(format!("{mp}: cannot read file: {e}")))?;
-    let model = Model::open(blob.as_slice()).map_err(|e| Failure(format!("{mp}: {e}")))?;
+    let mp = req.model.name();
+    let file;
+    let bytes = match req.model {
+        ModelSource::File(path) => {
+            file = AlignedBytes::read(path)
+                .map_err(|e| Failure(format!("{mp}: cannot read file: {e}")))?;
+            file.as_slice()
+        }
+        ModelSource::Embedded(bytes) => bytes,
+    };
+    let model = Model::open(bytes).map_err(|e| Failure(format!("{mp}: {e}")))?;
     let gt = req
         .gt
         .map(|p| geometry::read_transform(p).map_err(Failure))
@@ -128,7 +154,7 @@ pub fn run(req: &Request<'_>) -> Res<()> {
 
     if let Some(path) = req.json {
         let mut doc = json!({
-            "model": req.model.display().to_string(),
+            "model": req.model.name(),
             "src": req.src.display().to_string(),
             "ref": req.reference.display().to_string(),
             "transform": out.transform,
@@ -206,7 +232,7 @@ fn engine_message(e: &Error, req: &Request<'_>) -> String {
             "registering {} to {} with {}: {e}",
             req.src.display(),
             req.reference.display(),
-            req.model.display()
+            req.model.name()
         ),
     }
 }

@@ -15,6 +15,9 @@ use embedded_graphics::text::{Baseline, Text};
 use plotters::prelude::*;
 use speal_core::input::Point;
 
+mod curves;
+pub use curves::{Chart, Series, training_charts, write_charts_png};
+
 /// Colour of the i-th cloud: reference blue, source orange, then further distinct colours.
 pub fn palette(i: usize) -> [u8; 3] {
     const P: [[u8; 3]; 8] = [
@@ -112,6 +115,9 @@ pub enum ViewError {
     /// Nothing to draw.
     #[error("no finite points to draw")]
     Empty,
+    /// An input could not be read (a training log line that is not JSON).
+    #[error("{0}")]
+    Input(String),
     /// The image could not be written.
     #[error("{path}: cannot write the PNG: {reason}")]
     Write {
@@ -232,25 +238,32 @@ pub fn render(panels: &[Panel], style: &Style) -> Result<(Vec<u8>, u32, u32), Vi
         }
         let _ = root.present();
     }
-    let mut canvas = Canvas {
-        buf: &mut buf,
-        w,
-        h,
-    };
+    draw_texts(&mut buf, w, h, texts);
+    Ok((buf, w, h))
+}
+
+/// Draws text lines `(x, y, text, colour)` (top-left anchored, 6×10 bitmap font) into an RGB
+/// buffer of `w × h` pixels.
+fn draw_texts(buf: &mut [u8], w: u32, h: u32, texts: Vec<(i32, i32, String, [u8; 3])>) {
+    let mut canvas = Canvas { buf, w, h };
     for (x, y, text, [r, g, b]) in texts {
         let style = MonoTextStyle::new(&FONT_6X10, Rgb888::new(r, g, b));
         let _ =
             Text::with_baseline(&text, EgPoint::new(x, y), style, Baseline::Top).draw(&mut canvas);
     }
-    Ok((buf, w, h))
 }
 
 /// Renders `panels` into the PNG file `path`.
 pub fn write_png(panels: &[Panel], style: &Style, path: &Path) -> Result<(), ViewError> {
     let (buf, w, h) = render(panels, style)?;
+    save_rgb(&buf, w, h, path)
+}
+
+/// Writes an RGB buffer as the PNG file `path`.
+fn save_rgb(buf: &[u8], w: u32, h: u32, path: &Path) -> Result<(), ViewError> {
     image::save_buffer_with_format(
         path,
-        &buf,
+        buf,
         w,
         h,
         image::ColorType::Rgb8,

@@ -6,7 +6,8 @@
 //!
 //! Everything here is written against burn's device-dispatched tensors, so one model runs on any
 //! backend the `burn` dependency enables: [`plain_device`] for inference and validation,
-//! [`autodiff_device`] for training. A forward pass on the autodiff device records a graph that is
+//! [`autodiff_device`] for training ([`training_device`]: CUDA with the `cuda` feature). A forward
+//! pass on the autodiff device records a graph that is
 //! only released by a backward pass, so inference belongs on the plain device (use
 //! [`burn::module::Module::valid`] to move a trained model there).
 //!
@@ -70,9 +71,31 @@ pub fn plain_device() -> Device {
     Device::flex()
 }
 
-/// The same backend with autodiff, for training.
+/// The same backend with autodiff (tests, gradient checks).
 pub fn autodiff_device() -> Device {
     Device::flex().autodiff()
+}
+
+/// The device of a training step: [`autodiff_device`], or with the `cuda` feature burn's CUDA
+/// backend with autodiff on the GPU that `SPEAL_CUDA_DEVICE` names (default 0; a value that is
+/// not an index is an error). Validation runs the core engine on the CPU either way.
+pub fn training_device() -> Result<Device> {
+    #[cfg(feature = "cuda")]
+    {
+        let index = match std::env::var("SPEAL_CUDA_DEVICE") {
+            Err(_) => 0,
+            Ok(v) => v.trim().parse::<usize>().map_err(|_| {
+                ReferenceError::Input(format!(
+                    "SPEAL_CUDA_DEVICE={v:?}: not a GPU index (0, 1, ...)"
+                ))
+            })?,
+        };
+        Ok(Device::cuda(index).autodiff())
+    }
+    #[cfg(not(feature = "cuda"))]
+    {
+        Ok(autodiff_device())
+    }
 }
 
 /// Errors of building the reference model or its inputs.

@@ -203,6 +203,13 @@ pub fn train(
     })?;
     let (mut weights, mut adam, mut state) = if resume {
         let c = checkpoint::load(run)?;
+        // The options may change on a resume (a new learning rate, more steps): `train.json`
+        // holds those now in force, and the log says from which step they apply.
+        write_json(&run_file(run, "train.json"), opts)?;
+        log_line(
+            &run_file(run, "log.jsonl"),
+            &json!({"resumed": true, "step": c.state.step, "options": opts}),
+        )?;
         (c.weights, c.adam, c.state)
     } else {
         let w = initial_state(config, opts.seed).map_err(|e| TrainError::Model(e.to_string()))?;

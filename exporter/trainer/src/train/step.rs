@@ -25,7 +25,7 @@ use crate::reference::matching::superpoint_matching;
 use crate::reference::registration::{
     FineCloud, gather_patches, optimal_transport_with, patch_scores,
 };
-use crate::reference::{Reference, autodiff_device};
+use crate::reference::{Reference, training_device};
 
 /// Loss values of a step, and the coarse precision of its predicted superpoint matches.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -236,7 +236,7 @@ pub fn train_step(
     pair: &Pair,
     seed: u64,
 ) -> Result<StepOutput, StepError> {
-    let device = autodiff_device();
+    let device = training_device().map_err(err)?;
     let reference = Reference::load(config, weights, &device).map_err(err)?;
     let alpha = weights
         .get(ALPHA)

@@ -269,7 +269,7 @@ fn sealed(header: &[u8]) -> Vec<u8> {
 
 #[test]
 fn include_blob_is_64_byte_aligned() {
-    static BYTES: &[u8] = speal_core::include_blob!("../Cargo.toml");
+    static BYTES: &[u8] = speal_core::include_blob!("../../Cargo.toml");
     assert_eq!(BYTES.as_ptr() as usize % 64, 0);
-    assert_eq!(BYTES, include_bytes!("../Cargo.toml"));
+    assert_eq!(BYTES, include_bytes!("../../Cargo.toml"));
 }

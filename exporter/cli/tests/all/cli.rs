@@ -95,11 +95,3 @@ fn info_on_a_corrupted_blob_fails_with_the_reason() {
             .contains("none.speal")
     );
 }
-
-#[test]
-fn later_subcommands_refuse_clearly() {
-    let out = speal().args(["register", "a", "b"]).output().unwrap();
-    assert_eq!(out.status.code(), Some(3));
-    let err = String::from_utf8(out.stderr).unwrap();
-    assert!(err.contains("not yet implemented"), "{err}");
-}

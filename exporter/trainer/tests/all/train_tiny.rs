@@ -227,8 +227,14 @@ fn rre_rte(out: &[[f32; 4]; 4], gt: &Matrix4) -> (f64, f64) {
 /// Not yet met: the 160 steps this test can afford lower the circle and point matching losses
 /// about 2×, and even 500 steps (lr 2e-3) only 3.3× (3.22 → 0.97 over the first and last ten
 /// steps, a plateau near 0.85–1.1 from step 340 on), so the criterion is not a matter of steps
-/// alone (the trainer issue's open criterion); run it with
-/// `cargo test --release -p speal-trainer --test train_tiny -- --ignored --nocapture`.
+/// alone (the trainer issue's open criterion). Part of it is the circle loss itself: every
+/// log-sum-exp keeps exp(0) = 1 per entry (facts §6.3), so a row's loss never falls below
+/// softplus(ln N_ref + ln N_src) / γ, the floor a perfect match reaches (0.27 at 230 superpoints
+/// and γ = 40), and coarse + fine cannot fall tenfold from an initial ≈ 3 unless the point
+/// matching loss goes almost to zero. `geotransformer-lidar` on one KITTI-like pair at lr 1e-4
+/// (no augmentation) reaches that floor and registers the pair at RRE 0.06° after 100 steps of
+/// 3 s, too long for CI. Run this test with
+/// `cargo test --release -p speal-trainer --test all train_tiny -- --ignored --nocapture`.
 #[test]
 #[ignore = "the overfit criterion is not met yet within the steps a test can afford"]
 fn tiny_model_overfits_one_pair_and_registers_it() {

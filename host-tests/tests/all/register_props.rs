@@ -40,7 +40,7 @@
 //!   (permuted where the order differs at near-ties) with the engine's estimate.
 //!
 //! About 0.7 s per case in release on one core; the default 24 cases take well under a
-//! minute. `PROPTEST_CASES=200 cargo test --release -p speal-host-tests --test register_props`
+//! minute. `PROPTEST_CASES=200 cargo test --release -p speal-host-tests --test all register_props`
 //! runs longer.
 
 use std::collections::BTreeSet;

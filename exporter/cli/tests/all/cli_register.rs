@@ -1,6 +1,7 @@
 //! `speal register` on the 3DMatch golden pair: the JSON transform equals the library's,
-//! every dump file has its shape, RRE/RTE are reported; and the failures (no `--model`, a
-//! missing cloud, a corrupted blob, a NaN coordinate) exit with their codes and messages.
+//! every dump file has its shape, RRE/RTE are reported; the embedded default model (or its
+//! absence) without `--model`; and the failures (a missing cloud, a corrupted blob, a NaN
+//! coordinate) exit with their codes and messages.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -197,20 +198,47 @@ fn register_golden_pair_matches_the_library() {
     assert_eq!(idx, want_idx);
 }
 
+/// The workspace root.
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// Without `--model` the command registers with the default model the build embedded from
+/// `models/default/` — the README's main job on the shipped sample pair, within the sample's
+/// thresholds — or, in a build without one, says so with exit code 3.
 #[test]
-fn register_without_model_says_there_is_no_default_yet() {
+fn register_without_model_uses_the_embedded_default() {
+    let sample = root().join("data/sample");
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("out.json");
     let out = speal()
         .arg("register")
-        .arg(input("src.npy"))
-        .arg(input("ref.npy"))
+        .arg(sample.join("src.npy"))
+        .arg(sample.join("ref.npy"))
+        .arg("--gt")
+        .arg(sample.join("gt.txt"))
+        .arg("--json")
+        .arg(&json)
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(3));
-    let err = stderr(&out);
-    assert!(
-        err.contains("no default model") && err.contains("--model"),
-        "{err}"
-    );
+    if root().join("models/default/speal-lidar.speal").is_file() {
+        assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert!(
+            v["model"].as_str().unwrap().contains("embedded default"),
+            "{v}"
+        );
+        let (rre, rte) = (v["rre_deg"].as_f64().unwrap(), v["rte_m"].as_f64().unwrap());
+        assert!(rre < 5.0 && rte < 2.0, "RRE {rre}°, RTE {rte} m");
+    } else {
+        assert_eq!(out.status.code(), Some(3));
+        let err = stderr(&out);
+        assert!(
+            err.contains("embeds no default model") && err.contains("--model"),
+            "{err}"
+        );
+    }
 }
 
 #[test]

@@ -37,7 +37,7 @@ fn header_is_current() {
     assert!(
         committed == fresh,
         "core/include/speal.h is stale; regenerate with \
-         `SPEAL_BLESS=1 cargo test -p speal-host-tests --test c_abi header_is_current`"
+         `SPEAL_BLESS=1 cargo test -p speal-host-tests --test all c_abi::header_is_current`"
     );
 }
 

@@ -98,6 +98,14 @@ fn train_resume_eval_and_export() {
         .filter_map(|v| v["loss"].as_f64().and(v["step"].as_u64()))
         .collect();
     assert_eq!(steps, [1, 2, 3], "{log}");
+    // The resume is recorded with the options it ran under (here: 3 steps instead of 2).
+    let resumed: Vec<_> = lines.iter().filter(|v| v["resumed"] == true).collect();
+    assert_eq!(resumed.len(), 1, "{log}");
+    assert_eq!(resumed[0]["step"], 2);
+    assert_eq!(resumed[0]["options"]["steps"], 3);
+    let opts: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("train.json")).unwrap()).unwrap();
+    assert_eq!(opts["steps"], 3);
     assert!(
         lines
             .iter()

@@ -1,0 +1,4 @@
+//! The trainer's integration tests in one binary.
+
+mod reference_autodiff;
+mod train_tiny;
