@@ -79,7 +79,7 @@ for d in datasets:
         s = r["summary"]
         f = lambda v, fmt: "–" if v is None else fmt.format(v)
         errors = [p["error"] for p in r["pairs"] if p.get("error")]
-        note = f" ({len(errors)} refused: {errors[0][:90]})" if errors else ""
+        note = f" ({len(errors)} refused: {errors[0].removeprefix('engine: ')})" if errors else ""
         print(f"| {d} | {method} | {s['pairs']} | {f(s['rr'], '{:.0%}')}{note} | "
               f"{f(s['rre_deg'], '{:.2f}')} | {f(s['rte_m'], '{:.3f}')} | {f(s['ir'], '{:.3f}')} | "
               f"{f(s['time_s'], '{:.2f} s')} |")

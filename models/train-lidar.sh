@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Trains, or resumes, the LiDAR models on the synthetic KITTI-like and cross-source training
 # sets: `speal-lidar` (run `speal`) and its GeoTransformer ablation
-# `geotransformer-lidar` (run `geo`), same data, options and seed.
+# `geotransformer-lidar` (run `geo`), same data, options and seed; gravity-aligned rotation
+# augmentation (any heading, tilts within 5°; the runs used the official any-attitude draw
+# before steps 1942 / 1634).
 #
 #   models/train-lidar.sh data                 generate the data into $DATA (deterministic)
 #   models/train-lidar.sh speal|geo [--resume] train in $RUNS/<run> (one thread each: run both)
@@ -59,6 +61,7 @@ speal | geo)
     run=$1; shift
     exec "$SPEAL" train --preset "$(preset $run)" --dataset "$DATA/train" --val "$DATA/val" \
         --out "$RUNS/$run" --steps 100000 --point-limit 12000 --lr 1e-4 --decay-epochs 4 \
+        --rotation gravity --max-tilt-deg 5 \
         --checkpoint-minutes 10 --val-every 500 --val-limit 24 --quiet "$@"
     ;;
 pack)
@@ -72,5 +75,5 @@ unpack)
     cp -r "$ROOT/models/runs/$run"/. "$RUNS/$run/"
     ;;
 *)
-    sed -n '2,13p' "$0"; exit 2 ;;
+    sed -n '2,15p' "$0"; exit 2 ;;
 esac

@@ -1,15 +1,20 @@
 /* Firmware-style C consumer of speal_register: static buffers only, no malloc.
- * Usage: register BLOB SRC.f32 REF.f32   (raw little-endian x,y,z float triples)
+ * Usage: register (BLOB | --default) SRC.f32 REF.f32   (raw little-endian x,y,z float triples)
+ * `--default` uses the model embedded in libspeal.a (feature default-model; compile with
+ * -DSPEAL_WITH_DEFAULT_MODEL).
  * Prints `key=value` lines (floats as C99 hex, exact) that the Rust test compares with the
  * Rust API. */
 #include <stdio.h>
 #include <string.h>
 
 #include "speal.h"
+#ifdef SPEAL_WITH_DEFAULT_MODEL
+#include "speal_default_model.h"
+#endif
 
 #define BLOB_MAX (16u * 1024u * 1024u)
 #define POINTS_MAX 40000u
-#define WORKSPACE_MAX (512u * 1024u * 1024u)
+#define WORKSPACE_MAX (1024u * 1024u * 1024u)
 #define CORR_MAX 65536u
 #define COARSE_MAX 1024u
 #define SKELETON_MAX 256u
@@ -36,31 +41,42 @@ static size_t read_file(const char *path, void *buf, size_t max) {
 
 int main(int argc, char **argv) {
     if (argc != 4) {
-        fprintf(stderr, "usage: %s BLOB SRC REF\n", argv[0]);
+        fprintf(stderr, "usage: %s (BLOB | --default) SRC REF\n", argv[0]);
         return 2;
     }
-    size_t len = read_file(argv[1], blob, BLOB_MAX);
+    const uint8_t *model_bytes = blob;
+    size_t len = 0;
+    if (strcmp(argv[1], "--default") == 0) {
+#ifdef SPEAL_WITH_DEFAULT_MODEL
+        model_bytes = speal_default_model_data();
+        len = speal_default_model_len();
+#else
+        fprintf(stderr, "built without the embedded default model\n");
+        return 2;
+#endif
+    } else {
+        len = read_file(argv[1], blob, BLOB_MAX);
+    }
     size_t n_src = read_file(argv[2], src, sizeof src) / (3 * sizeof(float));
     size_t n_ref = read_file(argv[3], ref, sizeof ref) / (3 * sizeof(float));
     if (speal_model_storage_size() > sizeof storage) {
         return 1;
     }
     const SpealModel *model = NULL;
-    int32_t rc = speal_model_open(blob, len, storage, sizeof storage, &model);
+    int32_t rc = speal_model_open(model_bytes, len, storage, sizeof storage, &model);
     printf("open=%d\n", rc);
     if (rc != SPEAL_OK) {
         return 1;
     }
-    /* Capacity: the larger cloud at level 0, halved per level. */
+    /* Capacity: the larger cloud at every level. Halving per level is not a bound: a LiDAR
+     * scan's sparse far rings keep one point per voxel at the next level too. */
     size_t n = n_src > n_ref ? n_src : n_ref;
     SpealCapacity cap = speal_capacity_for_points((uint32_t)n);
-    for (uint32_t s = 1, d = 2; s < SPEAL_MAX_STAGES; s++, d *= 2) {
-        cap.level_points[s] = (uint32_t)((n + d - 1) / d);
-    }
     size_t bytes = 0;
     rc = speal_workspace_bytes(model, &cap, &bytes);
     printf("workspace=%d\nworkspace_bytes=%zu\n", rc, bytes);
     if (rc != SPEAL_OK || bytes > sizeof workspace) {
+        fprintf(stderr, "workspace: %zu bytes needed, %zu available\n", bytes, sizeof workspace);
         return 1;
     }
 

@@ -9,7 +9,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use speal_core::{ModelConfig, Preset};
 use speal_exporter::dataset::Dataset;
-use speal_exporter::dataset::augment::{Augmentation, TRAIN_POINT_LIMIT, training_sample};
+use speal_exporter::dataset::augment::{
+    Augmentation, Rotation, TRAIN_POINT_LIMIT, training_sample,
+};
 use speal_exporter::dataset::calibrate::calibrate;
 use speal_exporter::import::BaseConfig;
 use speal_trainer::train::adam::AdamConfig;
@@ -64,6 +66,14 @@ pub struct TrainArgs {
     /// Train without augmentation (noise, rotation, scale, shift).
     #[arg(long)]
     no_augment: bool,
+    /// Random rotation of the augmentation: `full` (any attitude, the official draw) or
+    /// `gravity` (any heading, tilts within --max-tilt-deg: for gravity-aligned data such as
+    /// vehicle LiDAR and georeferenced scans; the model then expects z up).
+    #[arg(long, value_enum, default_value_t = RotationArg::Full)]
+    rotation: RotationArg,
+    /// Largest tilt about x and about y of `--rotation gravity`, degrees.
+    #[arg(long, default_value_t = 5.0)]
+    max_tilt_deg: f64,
     /// Keep the configuration's neighbour limits instead of calibrating them on the data.
     #[arg(long)]
     no_calibrate: bool,
@@ -84,6 +94,13 @@ pub struct TrainArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+}
+
+/// `--rotation`.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum RotationArg {
+    Full,
+    Gravity,
 }
 
 /// Exit code of an interrupted run (after its checkpoint is written).
@@ -142,10 +159,25 @@ fn run_inner(a: &TrainArgs) -> Result<i32, String> {
     if data.is_empty() {
         return Err(format!("{}: no pairs to train on", dataset.display()));
     }
-    let augmentation = (!a.no_augment).then_some(match data.setting.as_deref() {
-        Some("3dmatch") => Augmentation::THREEDMATCH,
-        _ => Augmentation::KITTI,
-    });
+    if !(a.max_tilt_deg.is_finite() && (0.0..=90.0).contains(&a.max_tilt_deg)) {
+        return Err(format!(
+            "--max-tilt-deg {} is not an angle in 0–90°",
+            a.max_tilt_deg
+        ));
+    }
+    let rotation = match a.rotation {
+        RotationArg::Full => Rotation::Full,
+        RotationArg::Gravity => Rotation::Gravity {
+            max_tilt_deg: a.max_tilt_deg,
+        },
+    };
+    let augmentation = (!a.no_augment).then_some(
+        match data.setting.as_deref() {
+            Some("3dmatch") => Augmentation::THREEDMATCH,
+            _ => Augmentation::KITTI,
+        }
+        .with_rotation(rotation),
+    );
     if !a.resume && !a.no_calibrate {
         let samples = (0..data.len())
             .cycle()

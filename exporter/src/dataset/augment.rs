@@ -4,7 +4,9 @@
 //! KITTI, in this order, updating the ground truth `(R, t)` (src → ref) with every step:
 //! 1. noise: every coordinate of both clouds `+= (U[0,1) − 0.5) · 0.01` (uniform ±0.005 m);
 //! 2. rotation `A` = Euler `zyx` with three angles `U[0, 2π)` (extrinsic:
-//!    `A = R_x(γ) R_y(β) R_z(α)`), applied with probability ½ to the reference
+//!    `A = R_x(γ) R_y(β) R_z(α)`; [`Rotation::Full`], the official draw) or, for gravity-aligned
+//!    data, a heading `α ~ U[0, 2π)` with tilts `β, γ ~ U(−θ, θ)` ([`Rotation::Gravity`]),
+//!    applied with probability ½ to the reference
 //!    (`ref ← A ref, R ← A R, t ← A t`), otherwise to the source (`src ← A src, R ← R Aᵀ`);
 //! 3. scale `s = 0.8 + 0.4 · U[0,1)`: both clouds and `t` times `s`;
 //! 4. shift `a, b ~ U(−2, 2)³`: `ref += a, src += b, t ← t + a − R b`.
@@ -17,6 +19,7 @@
 //! applied when loading, before augmentation.
 
 use rand::Rng;
+use serde::{Deserialize, Serialize};
 use speal_core::input::Point;
 
 use super::Pair;
@@ -25,8 +28,27 @@ use crate::geometry::{self, Matrix4};
 /// The point limit of training (facts §1.2).
 pub const TRAIN_POINT_LIMIT: usize = 30_000;
 
+/// The random rotation of [`augment`].
+///
+/// The official draw ([`Rotation::Full`]) turns clouds to any attitude, so that a model must
+/// learn invariance to all of SO(3). Vehicle LiDAR, stereo rigs on a car and georeferenced
+/// airborne scans share the gravity direction to a few degrees; a model trained with
+/// [`Rotation::Gravity`] learns only the heading (and small tilts) and needs far fewer steps,
+/// but it expects inputs with z up (within about the tilt it was trained with).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rotation {
+    /// Euler `zyx` angles all `U[0, 2π)` (facts §6.5).
+    Full,
+    /// Heading `U[0, 2π)` about z; the y and x angles `U(−max_tilt_deg, max_tilt_deg)`.
+    Gravity {
+        /// Largest tilt about y and about x, degrees.
+        max_tilt_deg: f64,
+    },
+}
+
 /// Which augmentation (facts §6.5).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Augmentation {
     /// Full width of the uniform coordinate noise (KITTI 0.01, 3DMatch 0.005): each coordinate
     /// moves by `(U[0,1) − 0.5) · noise`.
@@ -37,6 +59,8 @@ pub struct Augmentation {
     pub scale: Option<(f64, f64)>,
     /// Per-axis shift bound `b`: `U(−b, b)` per cloud; `None`: no shift.
     pub shift: Option<f64>,
+    /// The random rotation.
+    pub rotation: Rotation,
 }
 
 impl Augmentation {
@@ -46,6 +70,7 @@ impl Augmentation {
         noise_after_rotation: false,
         scale: Some((0.8, 1.2)),
         shift: Some(2.0),
+        rotation: Rotation::Full,
     };
 
     /// The 3DMatch augmentation: rotation, then noise 0.005.
@@ -54,7 +79,13 @@ impl Augmentation {
         noise_after_rotation: true,
         scale: None,
         shift: None,
+        rotation: Rotation::Full,
     };
+
+    /// This augmentation with `rotation` instead.
+    pub const fn with_rotation(self, rotation: Rotation) -> Augmentation {
+        Augmentation { rotation, ..self }
+    }
 }
 
 /// Which cloud the random rotation turned.
@@ -120,7 +151,20 @@ pub fn augment(pair: &Pair, aug: &Augmentation, rng: &mut impl Rng) -> (Pair, Dr
         noise(&mut out, rng);
     }
     let tau = std::f64::consts::TAU;
-    let angles = [0, 1, 2].map(|_| rng.random::<f64>() * tau);
+    let angles = match aug.rotation {
+        Rotation::Full => [0, 1, 2].map(|_| rng.random::<f64>() * tau),
+        Rotation::Gravity { max_tilt_deg } => {
+            let tilt = max_tilt_deg.to_radians();
+            [0, 1, 2].map(|i| {
+                let u = rng.random::<f64>();
+                if i == 0 {
+                    u * tau
+                } else {
+                    (2.0 * u - 1.0) * tilt
+                }
+            })
+        }
+    };
     let a = euler_zyx(angles);
     let rotated = if rng.random::<f64>() > 0.5 {
         Rotated::Ref
@@ -253,7 +297,7 @@ mod tests {
         let pair = exact_pair();
         assert!(max_residual(&pair) < 1e-4);
         for seed in 0..20 {
-            for aug in [Augmentation::KITTI, Augmentation::THREEDMATCH] {
+            for aug in [Augmentation::KITTI, Augmentation::THREEDMATCH, GRAVITY] {
                 let quiet = Augmentation { noise: 0.0, ..aug };
                 let mut rng = ChaCha8Rng::seed_from_u64(seed);
                 let (out, d) = augment(&pair, &quiet, &mut rng);
@@ -336,6 +380,30 @@ mod tests {
         // Binomial(400, ½): 4 standard deviations is ±40.
         assert!((160..=240).contains(&refs), "{refs}");
         assert!(smin < 0.85 && smax > 1.15);
+    }
+
+    const GRAVITY: Augmentation =
+        Augmentation::KITTI.with_rotation(Rotation::Gravity { max_tilt_deg: 5.0 });
+
+    #[test]
+    fn gravity_rotation_turns_the_heading_and_tilts_a_little() {
+        let pair = exact_pair();
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let (mut max_tilt, mut headings) = (0f64, Vec::new());
+        for _ in 0..400 {
+            let (_, d) = augment(&pair, &GRAVITY, &mut rng);
+            assert!((0.0..std::f64::consts::TAU).contains(&d.angles[0]));
+            assert!(d.angles[1..].iter().all(|a| a.abs() < 5f64.to_radians()));
+            assert_eq!(d.rotation, euler_zyx(d.angles));
+            // The angle between the turned vertical A·e_z and e_z.
+            let tilt = d.rotation[2][2].clamp(-1.0, 1.0).acos().to_degrees();
+            max_tilt = max_tilt.max(tilt);
+            headings.push(d.angles[0]);
+        }
+        // Two tilts of at most 5° each leave the vertical within √2·5°; they reach past 5°.
+        assert!(max_tilt < 5.0 * 2f64.sqrt() && max_tilt > 4.0, "{max_tilt}");
+        headings.sort_by(f64::total_cmp);
+        assert!(headings[0] < 0.1 && headings[399] > std::f64::consts::TAU - 0.1);
     }
 
     #[test]

@@ -3,10 +3,10 @@
 //! random patch pairs, a scalar loss over all outputs and the backward pass, on the autodiff
 //! device, for `speal-lidar` (N_s = 16) and `geotransformer-lidar` (N_s = 0).
 //!
-//! `cargo run --release -p speal-trainer --example step_profile -- [DIR] [POINTS] [STEPS] [OT]`
-//! (DIR holds `ref.npy` and `src.npy`; default the bench pair of the shared data, 8 000 points
-//! per cloud, 2 steps per preset, the first a warm-up; OT `f32` (default, the training form)
-//! or `f64`).
+//! `cargo run --release -p speal-trainer --example step_profile -- [DIR] [POINTS] [STEPS] [OT]
+//! [PRESET,...]` (DIR holds `ref.npy` and `src.npy`; default the bench pair of the shared data,
+//! 8 000 points per cloud, 2 steps per preset, the first a warm-up; OT `f32` (default, the
+//! training form) or `f64`; presets default `speal-lidar,geotransformer-lidar`).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -91,7 +91,13 @@ fn main() {
         ref_points.len(),
         src_points.len()
     );
-    for preset in [Preset::SpealLidar, Preset::GeoTransformerLidar] {
+    let presets: Vec<Preset> = args
+        .get(5)
+        .map_or("speal-lidar,geotransformer-lidar", String::as_str)
+        .split(',')
+        .map(|n| Preset::from_name(n).unwrap_or_else(|| panic!("unknown preset {n}")))
+        .collect();
+    for preset in presets {
         let config = preset.config();
         let mut state = random_state(&config, 7);
         state.tensors.insert(

@@ -10,12 +10,22 @@ use speal_core::{Error, Model, Preset};
 use speal_exporter::blob::{AlignedBytes, random_blob};
 use speal_host_tests::workspace_root;
 
-fn generate_header() -> String {
-    let core = workspace_root().join("core");
-    let config = cbindgen::Config::from_file(core.join("cbindgen.toml")).unwrap();
+/// The headers cbindgen generates: `(committed path, crate folder, source file)`.
+const HEADERS: [(&str, &str, &str); 2] = [
+    ("core/include/speal.h", "core", "src/capi.rs"),
+    (
+        "core/include/speal_default_model.h",
+        "core/ffi",
+        "src/default_model.rs",
+    ),
+];
+
+fn generate_header(krate: &str, source: &str) -> String {
+    let dir = workspace_root().join(krate);
+    let config = cbindgen::Config::from_file(dir.join("cbindgen.toml")).unwrap();
     let bindings = cbindgen::Builder::new()
         .with_config(config)
-        .with_src(core.join("src/capi.rs"))
+        .with_src(dir.join(source))
         .generate()
         .expect("cbindgen");
     let mut out = Vec::new();
@@ -23,37 +33,31 @@ fn generate_header() -> String {
     String::from_utf8(out).unwrap()
 }
 
-fn header_path() -> PathBuf {
-    workspace_root().join("core/include/speal.h")
-}
-
 #[test]
-fn header_is_current() {
-    let fresh = generate_header();
-    if std::env::var_os("SPEAL_BLESS").is_some() {
-        std::fs::write(header_path(), &fresh).unwrap();
+fn headers_are_current() {
+    for (header, krate, source) in HEADERS {
+        let fresh = generate_header(krate, source);
+        let path = workspace_root().join(header);
+        if std::env::var_os("SPEAL_BLESS").is_some() {
+            std::fs::write(&path, &fresh).unwrap();
+        }
+        let committed = std::fs::read_to_string(&path).unwrap_or_default();
+        assert!(
+            committed == fresh,
+            "{header} is stale; regenerate with \
+             `SPEAL_BLESS=1 cargo test -p speal-host-tests --test all c_abi::headers_are_current`"
+        );
     }
-    let committed = std::fs::read_to_string(header_path()).unwrap_or_default();
-    assert!(
-        committed == fresh,
-        "core/include/speal.h is stale; regenerate with \
-         `SPEAL_BLESS=1 cargo test -p speal-host-tests --test all c_abi::header_is_current`"
-    );
 }
 
 /// Builds `libspeal.a` in its own target directory (the outer cargo holds the main one):
 /// the debug build of the no_std engine, or (`hosted`) the release build with the engine's
 /// `std` feature, which runs the same kernels as the Rust API in these tests.
 fn build_staticlib(hosted: bool) -> PathBuf {
-    let root = workspace_root();
-    let target = root
+    let target = workspace_root()
         .join("target")
         .join(if hosted { "c-abi-std" } else { "c-abi" });
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let mut cmd = Command::new(cargo);
-    cmd.current_dir(&root)
-        .args(["build", "-q", "-p", "speal-ffi", "--target-dir"])
-        .arg(&target);
+    let mut cmd = ffi_build(&target);
     if hosted {
         cmd.args(["--release", "--features", "std"]);
     }
@@ -64,10 +68,26 @@ fn build_staticlib(hosted: bool) -> PathBuf {
         .join("libspeal.a")
 }
 
+/// `cargo build -q -p speal-ffi --target-dir TARGET`, run from the workspace root.
+fn ffi_build(target: &Path) -> Command {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.current_dir(workspace_root())
+        .args(["build", "-q", "-p", "speal-ffi", "--target-dir"])
+        .arg(target);
+    cmd
+}
+
 fn compile_c(source: &str, lib: &Path, out: &Path) {
+    compile_c_with(source, lib, out, &[]);
+}
+
+/// [`compile_c`] with extra compiler flags (e.g. `-DSPEAL_WITH_DEFAULT_MODEL`).
+fn compile_c_with(source: &str, lib: &Path, out: &Path, flags: &[&str]) {
     let root = workspace_root();
     let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
     let status = Command::new(cc)
+        .args(flags)
         .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-O1", "-I"])
         .arg(root.join("core/include"))
         .arg(root.join("host-tests/c").join(source))
@@ -184,35 +204,28 @@ fn hex(x: f64) -> String {
     }
 }
 
-#[test]
-fn c_program_registers_a_real_pair_as_the_rust_api_does() {
+/// Runs the C `register` program on `src`/`reference` (written as raw f32 files next to `exe`)
+/// with `model_args` naming the model, and asserts that its report equals the Rust API's
+/// registration with `model`: transform bits, counts, sums, the coarse hash. Returns the report
+/// and the transform.
+fn run_against_rust(
+    exe: &Path,
+    model_args: &[&std::ffi::OsStr],
+    model: &Model<'_>,
+    src: &[[f32; 3]],
+    reference: &[[f32; 3]],
+) -> (String, [[f32; 4]; 4]) {
     use speal_core::{Options, register};
-    let dir = tempfile::tempdir().unwrap();
-    let exe = dir.path().join("register");
-    compile_c("register.c", &build_staticlib(true), &exe);
-
-    let case = "geotransformer_3dmatch_small";
-    let blob = speal_host_tests::golden_blob(case);
-    let blob_path = dir.path().join("model.speal");
-    std::fs::write(&blob_path, blob.as_slice()).unwrap();
-    let model = Model::open(blob.as_slice()).unwrap();
-    let data =
-        speal_host_tests::shared_dir().join("data/3dmatch/fragments_2p5cm/7-scenes-redkitchen");
-    let load = |n: &str| {
-        speal_exporter::cloud::read_cloud(&data.join(n))
-            .unwrap()
-            .points
-    };
-    let (src, reference) = (load("cloud_bin_5.npy"), load("cloud_bin_0.npy"));
+    let dir = exe.parent().unwrap();
     let write = |name: &str, p: &[[f32; 3]]| {
-        let path = dir.path().join(name);
+        let path = dir.join(name);
         std::fs::write(&path, bytemuck::cast_slice::<[f32; 3], u8>(p)).unwrap();
         path
     };
-    let (src_path, ref_path) = (write("src.f32", &src), write("ref.f32", &reference));
-
-    let run = Command::new(&exe)
-        .args([&blob_path, &src_path, &ref_path])
+    let (src_path, ref_path) = (write("src.f32", src), write("ref.f32", reference));
+    let run = Command::new(exe)
+        .args(model_args)
+        .args([&src_path, &ref_path])
         .output()
         .unwrap();
     let out = String::from_utf8(run.stdout).unwrap();
@@ -222,17 +235,17 @@ fn c_program_registers_a_real_pair_as_the_rust_api_does() {
         String::from_utf8_lossy(&run.stderr)
     );
 
-    let cap = Capacity::geometric(src.len().max(reference.len()) as u32, 2);
+    let cap = Capacity::for_points(src.len().max(reference.len()) as u32);
     let config = model.config();
     let bytes = workspace_bytes(config, &cap);
     assert_eq!(value(&out, "workspace_bytes"), bytes.to_string());
     let mut arena = vec![0u64; bytes / 8 + 1];
     let r = register(
-        &model,
+        model,
         &cap,
         bytemuck::cast_slice_mut(&mut arena),
-        &src,
-        &reference,
+        src,
+        reference,
         Options::default(),
     )
     .unwrap();
@@ -276,6 +289,30 @@ fn c_program_registers_a_real_pair_as_the_rust_api_does() {
         r.inliers,
         r.transform
     );
+    (out, r.transform)
+}
+
+#[test]
+fn c_program_registers_a_real_pair_as_the_rust_api_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let exe = dir.path().join("register");
+    compile_c("register.c", &build_staticlib(true), &exe);
+
+    let case = "geotransformer_3dmatch_small";
+    let blob = speal_host_tests::golden_blob(case);
+    let blob_path = dir.path().join("model.speal");
+    std::fs::write(&blob_path, blob.as_slice()).unwrap();
+    let model = Model::open(blob.as_slice()).unwrap();
+    let data =
+        speal_host_tests::shared_dir().join("data/3dmatch/fragments_2p5cm/7-scenes-redkitchen");
+    let load = |n: &str| {
+        speal_exporter::cloud::read_cloud(&data.join(n))
+            .unwrap()
+            .points
+    };
+    let (src, reference) = (load("cloud_bin_5.npy"), load("cloud_bin_0.npy"));
+
+    let (out, _) = run_against_rust(&exe, &[blob_path.as_os_str()], &model, &src, &reference);
 
     let code = |e: Error| e.code().to_string();
     assert_eq!(value(&out, "null"), code(Error::NullArgument));
@@ -303,4 +340,51 @@ fn c_program_registers_a_real_pair_as_the_rust_api_does() {
         })
     );
     assert_eq!(value(&out, "result_untouched"), "1");
+}
+
+/// The C example on the embedded default model (`libspeal.a` with feature `default-model`):
+/// with `models/default/speal-lidar.speal` in the checkout, `register --default SRC REF`
+/// registers the sample pair (`data/sample/`) within 5° / 2 m and agrees with the Rust API
+/// bit for bit; without the file, the feature's build stops and names it.
+#[test]
+fn c_program_registers_the_sample_with_the_embedded_default() {
+    let root = workspace_root();
+    let blob_file = root.join("models/default/speal-lidar.speal");
+    let target = root.join("target/c-abi-default");
+    let mut build = ffi_build(&target);
+    build.args(["--release", "--features", "std default-model"]);
+    if !blob_file.is_file() {
+        let out = build.output().expect("running cargo");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success());
+        assert!(err.contains("speal-lidar.speal is absent"), "{err}");
+        return;
+    }
+    assert!(build.status().expect("running cargo").success());
+    let dir = tempfile::tempdir().unwrap();
+    let exe = dir.path().join("register");
+    compile_c_with(
+        "register.c",
+        &target.join("release/libspeal.a"),
+        &exe,
+        &["-DSPEAL_WITH_DEFAULT_MODEL"],
+    );
+    let bytes = AlignedBytes::copy_from(&std::fs::read(&blob_file).unwrap());
+    let model = Model::open(bytes.as_slice()).unwrap();
+    let sample = root.join("data/sample");
+    let load = |n: &str| {
+        speal_exporter::cloud::read_cloud(&sample.join(n))
+            .unwrap()
+            .points
+    };
+    let (src, reference) = (load("src.npy"), load("ref.npy"));
+    let flag = std::ffi::OsStr::new("--default");
+    let (_, t) = run_against_rust(&exe, &[flag], &model, &src, &reference);
+    let gt = speal_exporter::geometry::read_transform(&sample.join("gt.txt")).unwrap();
+    let est = t.map(|row| row.map(f64::from));
+    let (rre, rte) = (
+        speal_exporter::geometry::rre_deg(&est, &gt),
+        speal_exporter::geometry::rte_m(&est, &gt),
+    );
+    assert!(rre < 5.0 && rte < 2.0, "RRE {rre}°, RTE {rte} m");
 }

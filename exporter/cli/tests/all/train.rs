@@ -46,7 +46,7 @@ fn train_resume_eval_and_export() {
         &[&data],
     ));
     let train = |steps: &str, resume: bool| {
-        let mut args = vec![
+        let mut args: Vec<&str> = vec![
             "train",
             "--preset",
             "speal-tiny",
@@ -59,7 +59,7 @@ fn train_resume_eval_and_export() {
             "9",
         ];
         if resume {
-            args.push("--resume");
+            args.extend(["--resume", "--rotation", "gravity", "--max-tilt-deg", "4"]);
         }
         let out = Command::new(env!("CARGO_BIN_EXE_speal"))
             .args(&args)
@@ -87,6 +87,9 @@ fn train_resume_eval_and_export() {
     ] {
         assert!(run.join(f).is_file(), "{f} missing");
     }
+    let first_opts: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("train.json")).unwrap()).unwrap();
+    assert_eq!(first_opts["augmentation"]["rotation"], "full");
     train("3", true);
     let log = std::fs::read_to_string(run.join("log.jsonl")).unwrap();
     let lines: Vec<serde_json::Value> = log
@@ -103,9 +106,12 @@ fn train_resume_eval_and_export() {
     assert_eq!(resumed.len(), 1, "{log}");
     assert_eq!(resumed[0]["step"], 2);
     assert_eq!(resumed[0]["options"]["steps"], 3);
+    let aug = |v: &serde_json::Value| v["augmentation"]["rotation"].clone();
+    assert_eq!(aug(&resumed[0]["options"])["gravity"]["max_tilt_deg"], 4.0);
     let opts: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("train.json")).unwrap()).unwrap();
     assert_eq!(opts["steps"], 3);
+    assert_eq!(aug(&opts)["gravity"]["max_tilt_deg"], 4.0);
     assert!(
         lines
             .iter()

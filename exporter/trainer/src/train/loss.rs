@@ -111,32 +111,22 @@ impl CircleParams {
     }
 }
 
-/// The overlap-aware circle loss (facts §6.3) of L2-normalised `reference` `[N, C]` against
-/// `source` `[M, C]` features with the GT overlaps `gt` (indices into those rows; every other
-/// pair has overlap 0): `d = sqrt(max(2 − 2 a·b, 0))`; pos = `O > positive_overlap`, neg =
-/// `O = 0`; detached weights `β⁺ = max(0, d − 1e5[¬pos] − O_p)·sqrt(O[pos])`,
-/// `β⁻ = max(0, O_n − d − 1e5[¬neg])`; per row and per column
-/// `softplus(LSE(γ(d − Δp)β⁺) + LSE(γ(Δn − d)β⁻)) / γ` (zero-weight entries included in the
-/// LSEs); ½ (mean over rows with ≥ 1 positive and ≥ 1 negative + the same over columns). A side
-/// without such a line contributes 0.
-pub fn circle_loss(
-    reference: Tensor<2>,
-    source: Tensor<2>,
+/// The cells and lines of a circle loss: overlaps `[n × m]`, positive and negative cells, and
+/// the rows and columns with at least one of each (the lines the loss averages over).
+struct CircleLines {
+    overlap: Vec<f32>,
+    pos: Vec<bool>,
+    neg: Vec<bool>,
+    rows: Vec<bool>,
+    cols: Vec<bool>,
+}
+
+fn circle_lines(
+    n: usize,
+    m: usize,
     gt: &Correspondences,
     params: &CircleParams,
-) -> Result<Tensor<1>> {
-    let ([n, c], [m, c2]) = (reference.dims(), source.dims());
-    if c != c2 {
-        return Err(input(format!(
-            "circle loss: feature widths {c} (ref) and {c2} (src) differ"
-        )));
-    }
-    if !(params.log_scale.is_finite() && params.log_scale > 0.0) {
-        return Err(input(format!(
-            "circle loss: log scale {} is not positive",
-            params.log_scale
-        )));
-    }
+) -> Result<CircleLines> {
     let mut overlap = vec![0f32; n * m];
     for ((&i, &j), &o) in gt.ref_index.iter().zip(&gt.src_index).zip(&gt.overlap) {
         let (i, j) = (i as usize, j as usize);
@@ -166,6 +156,75 @@ pub fn circle_loss(
     let cols: Vec<bool> = (0..m)
         .map(|j| line_ok(&mut (0..n).map(|i| i * m + j)))
         .collect();
+    Ok(CircleLines {
+        overlap,
+        pos,
+        neg,
+        rows,
+        cols,
+    })
+}
+
+/// The smallest value [`circle_loss`] can take for `n × m` features with the GT `gt`: every
+/// weight zero (positives within `O_p`, negatives beyond `O_n`) leaves `exp(0) = 1` per entry
+/// in each log-sum-exp, so a row costs `softplus(2 ln m) / γ` and a column
+/// `softplus(2 ln n) / γ`; ½ (the row term if some row counts + the column term if some
+/// column counts). The loss above this floor is what training can still remove.
+pub fn circle_floor(
+    n: usize,
+    m: usize,
+    gt: &Correspondences,
+    params: &CircleParams,
+) -> Result<f64> {
+    let lines = circle_lines(n, m, gt, params)?;
+    let gamma = f64::from(params.log_scale);
+    let side = |count: usize, any: bool| {
+        let x = 2.0 * (count as f64).ln();
+        if any {
+            // softplus(x) = ln(1 + eˣ), written to stay finite for large x.
+            (x.max(0.0) + (-x.abs()).exp().ln_1p()) / gamma
+        } else {
+            0.0
+        }
+    };
+    let rows = side(m, lines.rows.iter().any(|&r| r));
+    let cols = side(n, lines.cols.iter().any(|&c| c));
+    Ok(0.5 * (rows + cols))
+}
+
+/// The overlap-aware circle loss (facts §6.3) of L2-normalised `reference` `[N, C]` against
+/// `source` `[M, C]` features with the GT overlaps `gt` (indices into those rows; every other
+/// pair has overlap 0): `d = sqrt(max(2 − 2 a·b, 0))`; pos = `O > positive_overlap`, neg =
+/// `O = 0`; detached weights `β⁺ = max(0, d − 1e5[¬pos] − O_p)·sqrt(O[pos])`,
+/// `β⁻ = max(0, O_n − d − 1e5[¬neg])`; per row and per column
+/// `softplus(LSE(γ(d − Δp)β⁺) + LSE(γ(Δn − d)β⁻)) / γ` (zero-weight entries included in the
+/// LSEs); ½ (mean over rows with ≥ 1 positive and ≥ 1 negative + the same over columns). A side
+/// without such a line contributes 0.
+pub fn circle_loss(
+    reference: Tensor<2>,
+    source: Tensor<2>,
+    gt: &Correspondences,
+    params: &CircleParams,
+) -> Result<Tensor<1>> {
+    let ([n, c], [m, c2]) = (reference.dims(), source.dims());
+    if c != c2 {
+        return Err(input(format!(
+            "circle loss: feature widths {c} (ref) and {c2} (src) differ"
+        )));
+    }
+    if !(params.log_scale.is_finite() && params.log_scale > 0.0) {
+        return Err(input(format!(
+            "circle loss: log scale {} is not positive",
+            params.log_scale
+        )));
+    }
+    let CircleLines {
+        overlap,
+        pos,
+        neg,
+        rows,
+        cols,
+    } = circle_lines(n, m, gt, params)?;
 
     let device = reference.device();
     let dtype = reference.dtype();
@@ -331,6 +390,34 @@ pub fn point_matching_loss(log_q: Tensor<3>, labels: &[bool]) -> Result<Tensor<1
     Ok(sum.div_scalar(count as f64).neg().cast(DType::F32))
 }
 
+/// A lower bound of [`point_matching_loss`] for `labels` `[P, K+1, K+1]`, whatever the scores:
+/// the optimal transport gives every real row and every real column a marginal of 1, so a
+/// line with `k` labelled cells costs at least `k ln k` (Jensen: `−Σ log p ≥ k ln k` when
+/// `Σ p ≤ 1`), and the loss is at least `max(Σ_rows k ln k, Σ_cols k ln k) / labels`. It is not
+/// zero where the positive radius lets a point match two: what training cannot remove.
+pub fn point_matching_floor(labels: &[bool], k: usize) -> f64 {
+    let n = k + 1;
+    let count = labels.iter().filter(|&&l| l).count();
+    if count == 0 || !labels.len().is_multiple_of(n * n) {
+        return 0.0;
+    }
+    let xlogx = |c: usize| {
+        if c > 1 {
+            c as f64 * (c as f64).ln()
+        } else {
+            0.0
+        }
+    };
+    let (mut rows, mut cols) = (0.0, 0.0);
+    for cells in labels.chunks_exact(n * n) {
+        for i in 0..k {
+            rows += xlogx((0..n).filter(|&j| cells[i * n + j]).count());
+            cols += xlogx((0..n).filter(|&j| cells[j * n + i]).count());
+        }
+    }
+    rows.max(cols) / count as f64
+}
+
 /// Squared distances under which a point-to-point distance counts as 0 in the skeleton loss:
 /// `sqrt(max(d², ε))`, so that coincident points (a skeleton point on a superpoint) get the
 /// norm's zero subgradient instead of an infinite one.
@@ -431,6 +518,11 @@ pub struct LossTerms {
     pub fine: Tensor<1>,
     /// Skeleton losses of the clouds (SPEAL only; ref and src).
     pub skeleton: Vec<Tensor<1>>,
+    /// The sum of both circle losses' floors ([`circle_floor`]): the least `coarse_nodes` +
+    /// `coarse_skeleton` can reach on this pair.
+    pub coarse_floor: f64,
+    /// A lower bound of `fine` on this pair's labels ([`point_matching_floor`]).
+    pub fine_floor: f64,
 }
 
 impl LossTerms {
@@ -579,6 +671,48 @@ mod tests {
                 assert!(gb[4].abs() + gb[5].abs() > 1e-6, "{gb:?}");
             }
         }
+    }
+
+    #[test]
+    fn circle_loss_reaches_its_floor_when_every_weight_is_zero() {
+        // One-hot features: matched rows at d = 0 ≤ O_p, all others at d = √2 ≥ O_n (1.4).
+        let params = CircleParams::from_config(&speal_core::Preset::SpealKitti.config().training);
+        let (n, m) = (3usize, 4usize);
+        let onehot = |rows: usize| {
+            let mut v = vec![0f64; rows * 4];
+            for r in 0..rows {
+                v[r * 4 + r] = 1.0;
+            }
+            tensor(&v, [rows, 4])
+        };
+        let o = vec![
+            vec![0.9, 0.0, 0.0, 0.0],
+            vec![0.0, 0.5, 0.0, 0.0],
+            vec![0.0, 0.0, 0.3, 0.0],
+        ];
+        let gt = gt_of(&o);
+        let loss = read(circle_loss(onehot(n), onehot(m), &gt, &params).unwrap())[0];
+        let floor = circle_floor(n, m, &gt, &params).unwrap();
+        let softplus = |x: f64| (1.0 + x.exp()).ln();
+        let gamma = f64::from(params.log_scale);
+        let want =
+            0.5 * (softplus(2.0 * (m as f64).ln()) + softplus(2.0 * (n as f64).ln())) / gamma;
+        assert!((floor - want).abs() < 1e-12, "{floor} vs {want}");
+        assert!((loss - floor).abs() < 1e-6, "loss {loss}, floor {floor}");
+        // Any other arrangement costs more.
+        let a = [unit2(0.0), unit2(60.0), unit2(200.0)];
+        let b = [unit2(3.0), unit2(70.0), unit2(230.0), unit2(120.0)];
+        let other = circle_loss(
+            tensor(&a.concat(), [3, 2]),
+            tensor(&b.concat(), [4, 2]),
+            &gt,
+            &params,
+        );
+        let other = read(other.unwrap())[0];
+        assert!(other > floor + 0.01, "{other} vs floor {floor}");
+        // No line with a positive: floor 0, as the loss.
+        let none = gt_of(&[vec![0.05, 0.0, 0.0, 0.0]]);
+        assert_eq!(circle_floor(1, 4, &none, &params).unwrap(), 0.0);
     }
 
     #[test]
@@ -816,6 +950,37 @@ mod tests {
     }
 
     #[test]
+    fn point_matching_floor_by_hand() {
+        // K = 2, one patch pair: row 0 labels columns 0 and 1 (2 ln 2), row 1 its dustbin
+        // cell, column 1 also labelled by row 0 only; columns: col 0 one label, col 1 one.
+        let k = 2;
+        let mut cells = vec![false; 9];
+        cells[0] = true; // (0, 0)
+        cells[1] = true; // (0, 1)
+        cells[5] = true; // (1, dustbin)
+        let want = 2.0 * 2f64.ln() / 3.0;
+        assert!((point_matching_floor(&cells, k) - want).abs() < 1e-12);
+        // The loss of the best assignment for these labels reaches the bound: p = ½, ½ in
+        // row 0 and 1 in row 1's dustbin.
+        let mut log_q = vec![-30.0f64; 9];
+        log_q[0] = 0.5f64.ln();
+        log_q[1] = 0.5f64.ln();
+        log_q[5] = 0.0;
+        let loss = read(point_matching_loss(tensor(&log_q, [1, 3, 3]), &cells).unwrap())[0];
+        assert!((loss - want).abs() < 1e-6, "{loss} vs {want}");
+        // One label per line: no floor.
+        let mut single = vec![false; 9];
+        single[0] = true;
+        single[4] = true;
+        assert_eq!(point_matching_floor(&single, k), 0.0);
+        // Column bound larger: rows 0 and 1 both label column 0.
+        let mut col = vec![false; 9];
+        col[0] = true;
+        col[3] = true;
+        assert!((point_matching_floor(&col, k) - 2f64.ln()).abs() < 1e-12);
+    }
+
+    #[test]
     fn total_weights_the_skeleton_terms() {
         let mut training = speal_core::Preset::SpealKitti.config().training;
         training.skeleton_loss_weight = 2.0;
@@ -824,6 +989,8 @@ mod tests {
             coarse_skeleton: Some(tensor(&[0.25], [1])),
             fine: tensor(&[3.0], [1]),
             skeleton: vec![tensor(&[0.5], [1]), tensor(&[-0.125], [1])],
+            coarse_floor: 0.0,
+            fine_floor: 0.0,
         };
         let want = 1.5 + 0.25 + 3.0 + 2.0 * (0.5 - 0.125);
         assert!((read(terms.total(&training))[0] - want).abs() < 1e-6);

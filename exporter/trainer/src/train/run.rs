@@ -41,7 +41,7 @@ pub struct TrainOptions {
     /// Random subset of at most this many points per cloud when loading (facts §1.2).
     pub point_limit: usize,
     /// Training augmentation (facts §6.5); `None`: off.
-    #[serde(skip)]
+    #[serde(default)]
     pub augmentation: Option<Augmentation>,
     /// Optimiser and learning-rate schedule.
     pub adam: AdamConfig,
@@ -265,8 +265,9 @@ pub fn train(
                 let applied = adam.update(&opts.adam, &mut weights, &grads);
                 let mut line = json!({
                     "step": step + 1, "pair": id, "lr": lr,
-                    "loss": l.total, "coarse": l.coarse, "fine": l.fine,
-                    "skeleton": l.skeleton, "pir": l.pir, "time_s": t0.elapsed().as_secs_f64(),
+                    "loss": l.total, "coarse": l.coarse, "coarse_skeleton": l.coarse_skeleton,
+                    "coarse_floor": l.coarse_floor, "fine_floor": l.fine_floor,
+                    "fine": l.fine, "skeleton": l.skeleton, "pir": l.pir, "time_s": t0.elapsed().as_secs_f64(),
                 });
                 if let Err(e) = applied {
                     line["skipped"] = json!(e.to_string());

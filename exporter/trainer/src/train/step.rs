@@ -17,8 +17,8 @@ use speal_exporter::import::StateDict;
 
 use super::ground_truth::{GroundTruthCloud, ground_truth, sample_pairs};
 use super::loss::{
-    CircleParams, LossTerms, PatchBatch, circle_loss, point_matching_labels, point_matching_loss,
-    skeleton_loss,
+    CircleParams, LossTerms, PatchBatch, circle_floor, circle_loss, point_matching_floor,
+    point_matching_labels, point_matching_loss, skeleton_loss,
 };
 use super::params::{ALPHA, gradients};
 use crate::reference::matching::superpoint_matching;
@@ -34,6 +34,12 @@ pub struct LossValues {
     pub total: f64,
     /// Circle losses (superpoint + skeleton blocks).
     pub coarse: f64,
+    /// The skeleton block's share of `coarse` (0 without a skeleton branch).
+    pub coarse_skeleton: f64,
+    /// The least `coarse` can reach on this pair (`loss::circle_floor` of both blocks).
+    pub coarse_floor: f64,
+    /// A lower bound of `fine` on this pair (`loss::point_matching_floor`).
+    pub fine_floor: f64,
     /// Point matching loss.
     pub fine: f64,
     /// Skeleton loss (both clouds; 0 without a skeleton branch).
@@ -117,9 +123,11 @@ pub fn losses(
     let h = [0, 1].map(|c| feats(c).narrow(0, 0, n_sp[c]));
     let params = CircleParams::from_config(&config.training);
     let coarse_nodes = circle_loss(h[0].clone(), h[1].clone(), &gt.nodes, &params).map_err(err)?;
+    let mut coarse_floor = circle_floor(n_sp[0], n_sp[1], &gt.nodes, &params).map_err(err)?;
     let ns = skeleton[0].len();
     let coarse_skeleton = if config.has_skeleton() && ns > 0 {
         let hs = [0, 1].map(|c| feats(c).narrow(0, n_sp[c], ns));
+        coarse_floor += circle_floor(ns, skeleton[1].len(), &gt.skeleton, &params).map_err(err)?;
         Some(circle_loss(hs[0].clone(), hs[1].clone(), &gt.skeleton, &params).map_err(err)?)
     } else {
         None
@@ -141,8 +149,8 @@ pub fn losses(
             }
         }
     }
-    let fine_loss = if slots[0].is_empty() {
-        Tensor::<1>::zeros([1], &reference.device)
+    let (fine_loss, fine_floor) = if slots[0].is_empty() {
+        (Tensor::<1>::zeros([1], &reference.device), 0.0)
     } else {
         let fine = [0, 1].map(|c| FineCloud {
             points: &clouds[c].fine,
@@ -174,7 +182,8 @@ pub fn losses(
             config.training.fine_positive_radius,
         )
         .map_err(err)?;
-        point_matching_loss(q, &labels).map_err(err)?
+        let floor = point_matching_floor(&labels, k);
+        (point_matching_loss(q, &labels).map_err(err)?, floor)
     };
     let mut skel_losses = Vec::new();
     for (c, side) in sides.iter().enumerate() {
@@ -221,6 +230,8 @@ pub fn losses(
             coarse_skeleton,
             fine: fine_loss,
             skeleton: skel_losses,
+            coarse_floor,
+            fine_floor,
         },
         pir,
     ))
@@ -249,13 +260,16 @@ pub fn train_step(
     for s in &terms.skeleton {
         skel += scalar(s)?;
     }
-    let mut coarse = scalar(&terms.coarse_nodes)?;
-    if let Some(c) = &terms.coarse_skeleton {
-        coarse += scalar(c)?;
-    }
+    let coarse_skeleton = match &terms.coarse_skeleton {
+        Some(c) => scalar(c)?,
+        None => 0.0,
+    };
     let values = LossValues {
         total: scalar(&total)?,
-        coarse,
+        coarse: scalar(&terms.coarse_nodes)? + coarse_skeleton,
+        coarse_skeleton,
+        coarse_floor: terms.coarse_floor,
+        fine_floor: terms.fine_floor,
         fine: scalar(&terms.fine)?,
         skeleton: skel,
         pir,

@@ -221,28 +221,25 @@ fn rre_rte(out: &[[f32; 4]; 4], gt: &Matrix4) -> (f64, f64) {
     (geometry::rre_deg(&t, gt), geometry::rte_m(&t, gt))
 }
 
-/// The tiny layout overfits one pair: the registration losses fall at least tenfold, and the
-/// core engine then registers the pair with the trained blob within 1°.
+/// The tiny layout overfits one pair: the registration losses fall at least tenfold above
+/// their floors, and the core engine then registers the pair with the trained blob within 1°.
 ///
-/// Not yet met: the 160 steps this test can afford lower the circle and point matching losses
-/// about 2×, and even 500 steps (lr 2e-3) only 3.3× (3.22 → 0.97 over the first and last ten
-/// steps, a plateau near 0.85–1.1 from step 340 on), so the criterion is not a matter of steps
-/// alone (the trainer issue's open criterion). Part of it is the circle loss itself: every
-/// log-sum-exp keeps exp(0) = 1 per entry (facts §6.3), so a row's loss never falls below
-/// softplus(ln N_ref + ln N_src) / γ, the floor a perfect match reaches (0.27 at 230 superpoints
-/// and γ = 40), and coarse + fine cannot fall tenfold from an initial ≈ 3 unless the point
-/// matching loss goes almost to zero. `geotransformer-lidar` on one KITTI-like pair at lr 1e-4
-/// (no augmentation) reaches that floor and registers the pair at RRE 0.06° after 100 steps of
-/// 3 s, too long for CI. Run this test with
-/// `cargo test --release -p speal-trainer --test all train_tiny -- --ignored --nocapture`.
+/// "Above their floors": the circle loss can never reach 0 — every log-sum-exp keeps
+/// exp(0) = 1 per entry (facts §6.3), so a perfect match still costs `softplus(2 ln N) / γ`
+/// per line (`loss::circle_floor`) — and the point matching loss cannot either where the
+/// positive radius gives a point two partners (`loss::point_matching_floor`, a lower bound:
+/// 0.33 on this pair). The trainer logs both floors per step; the test compares the mean of
+/// `coarse − coarse_floor + fine − fine_floor` over the first and the last ten steps. Measured
+/// (lr 2e-3, this pair of 3 000 points): 2.63 → 0.26 at step 434, 0.175 at step 500 (15×),
+/// 0.14 at step 600, where the blob registered the pair at RRE 0.11°, RTE 0.03 m. About 1 s
+/// per step on one core of this machine.
 #[test]
-#[ignore = "the overfit criterion is not met yet within the steps a test can afford"]
 fn tiny_model_overfits_one_pair_and_registers_it() {
     let dir = tempfile::tempdir().unwrap();
     let (data, r, s) = tiny_dataset(dir.path(), 3000);
     let config = Preset::SpealTiny.config();
     let run = dir.path().join("run");
-    let steps = 160;
+    let steps = 500;
     let stop = AtomicBool::new(false);
     let summary = train(
         &config,
@@ -259,12 +256,20 @@ fn tiny_model_overfits_one_pair_and_registers_it() {
     let reg: Vec<f64> = log
         .lines()
         .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-        .filter_map(|v| Some(v["coarse"].as_f64()? + v["fine"].as_f64()?))
+        .filter_map(|v| {
+            let (c, f) = (v["coarse"].as_f64()?, v["fine"].as_f64()?);
+            let (cf, ff) = (v["coarse_floor"].as_f64()?, v["fine_floor"].as_f64()?);
+            println!(
+                "step {}: coarse {c:.4} (floor {cf:.4}), fine {f:.4} (floor {ff:.4})",
+                v["step"]
+            );
+            Some(c - cf + f - ff)
+        })
         .collect();
     assert_eq!(reg.len() as u64, steps);
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let (first, last) = (mean(&reg[..10]), mean(&reg[reg.len() - 10..]));
-    println!("coarse + fine: first 10 steps {first:.4}, last 10 {last:.4}");
+    println!("losses above their floors: first 10 steps {first:.4}, last 10 {last:.4}");
     assert!(
         first >= 10.0 * last,
         "registration loss fell from {first} to {last}"
