@@ -20,6 +20,10 @@
 // Required alignment of a blob's first byte.
 #define SPEAL_BLOB_ALIGN 4
 
+// Stack bytes to give `speal_register` beside the workspace (measured on Cortex-M4F/M7 with
+// `speal-micro`; `speal_core::workspace::STACK_BUDGET`).
+#define SPEAL_STACK_BUDGET 131072
+
 // Not a speal blob.
 #define SPEAL_ERR_BAD_MAGIC 1
 
@@ -79,6 +83,24 @@
 
 // Internal consistency check failed (a bug, not an input problem).
 #define SPEAL_ERR_INTERNAL 99
+
+// Pipeline stage finished, as passed to a `SpealStageHook`: grid subsampling and neighbours.
+#define SPEAL_STAGE_PYRAMID 0
+
+// KPConv-FPN backbone.
+#define SPEAL_STAGE_BACKBONE 1
+
+// Skeleton Extraction Module.
+#define SPEAL_STAGE_SKELETON 2
+
+// (Skeleton-aware) geometric transformer.
+#define SPEAL_STAGE_TRANSFORMER 3
+
+// Superpoint and skeletal matching.
+#define SPEAL_STAGE_MATCHING 4
+
+// Optimal transport and local-to-global registration.
+#define SPEAL_STAGE_REGISTRATION 5
 
 // An opened model, placed in caller storage by `speal_model_open`. Opaque to C.
 typedef struct SpealModel SpealModel;
@@ -158,6 +180,10 @@ typedef struct SpealResult {
   uint32_t num_skeleton;
 } SpealResult;
 
+// Called by `speal_register_staged` as each stage finishes, with the caller's `context` and
+// the stage (`SPEAL_STAGE_*`); firmware reads a cycle counter there.
+typedef void (*SpealStageHook)(void *context, uint32_t stage);
+
 #ifdef __cplusplus
 extern "C" {
 #endif // __cplusplus
@@ -223,6 +249,24 @@ int32_t speal_register(const struct SpealModel *model,
                        size_t n_ref,
                        const struct SpealOutputs *outputs,
                        struct SpealResult *result);
+
+// `speal_register`, calling `hook(context, stage)` (if non-null) as each pipeline stage
+// finishes; the results are the same bits.
+//
+// # Safety
+// As `speal_register`; `hook`, if non-null, must be safe to call with `context`.
+int32_t speal_register_staged(const struct SpealModel *model,
+                              const struct SpealCapacity *cap,
+                              void *workspace,
+                              size_t workspace_len,
+                              const float *src,
+                              size_t n_src,
+                              const float *ref_points,
+                              size_t n_ref,
+                              const struct SpealOutputs *outputs,
+                              struct SpealResult *result,
+                              SpealStageHook hook,
+                              void *context);
 
 #ifdef __cplusplus
 }  // extern "C"

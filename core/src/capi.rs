@@ -28,6 +28,10 @@ pub const SPEAL_MAX_STAGES: usize = 8;
 pub const SPEAL_BLOB_VERSION: u32 = 1;
 /// Required alignment of a blob's first byte.
 pub const SPEAL_BLOB_ALIGN: usize = 4;
+/// Stack bytes to give `speal_register` beside the workspace (measured on Cortex-M4F/M7 with
+/// `speal-micro`; `speal_core::workspace::STACK_BUDGET`).
+pub const SPEAL_STACK_BUDGET: usize = 131_072;
+const _: () = assert!(SPEAL_STACK_BUDGET == crate::workspace::STACK_BUDGET);
 
 /// Not a speal blob.
 pub const SPEAL_ERR_BAD_MAGIC: i32 = 1;
@@ -445,6 +449,63 @@ pub unsafe extern "C" fn speal_register(
     outputs: *const SpealOutputs,
     result: *mut SpealResult,
 ) -> i32 {
+    // SAFETY: the caller's contract is this function's, with no hook.
+    unsafe {
+        speal_register_staged(
+            model,
+            cap,
+            workspace,
+            workspace_len,
+            src,
+            n_src,
+            ref_points,
+            n_ref,
+            outputs,
+            result,
+            None,
+            core::ptr::null_mut(),
+        )
+    }
+}
+
+/// Pipeline stage finished, as passed to a `SpealStageHook`: grid subsampling and neighbours.
+pub const SPEAL_STAGE_PYRAMID: u32 = 0;
+/// KPConv-FPN backbone.
+pub const SPEAL_STAGE_BACKBONE: u32 = 1;
+/// Skeleton Extraction Module.
+pub const SPEAL_STAGE_SKELETON: u32 = 2;
+/// (Skeleton-aware) geometric transformer.
+pub const SPEAL_STAGE_TRANSFORMER: u32 = 3;
+/// Superpoint and skeletal matching.
+pub const SPEAL_STAGE_MATCHING: u32 = 4;
+/// Optimal transport and local-to-global registration.
+pub const SPEAL_STAGE_REGISTRATION: u32 = 5;
+
+/// Called by `speal_register_staged` as each stage finishes, with the caller's `context` and
+/// the stage (`SPEAL_STAGE_*`); firmware reads a cycle counter there.
+pub type SpealStageHook = Option<unsafe extern "C" fn(context: *mut c_void, stage: u32)>;
+
+/// `speal_register`, calling `hook(context, stage)` (if non-null) as each pipeline stage
+/// finishes; the results are the same bits.
+///
+/// # Safety
+/// As `speal_register`; `hook`, if non-null, must be safe to call with `context`.
+#[unsafe(no_mangle)]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn speal_register_staged(
+    model: *const SpealModel,
+    cap: *const SpealCapacity,
+    workspace: *mut c_void,
+    workspace_len: usize,
+    src: *const f32,
+    n_src: usize,
+    ref_points: *const f32,
+    n_ref: usize,
+    outputs: *const SpealOutputs,
+    result: *mut SpealResult,
+    hook: SpealStageHook,
+    context: *mut c_void,
+) -> i32 {
     code((|| {
         if model.is_null()
             || cap.is_null()
@@ -479,7 +540,21 @@ pub unsafe extern "C" fn speal_register(
             // SAFETY: non-null and readable per the caller's contract.
             Some(unsafe { outputs.read() })
         };
-        let out = crate::register(model, &cap, ws, src, rp, crate::Options::default())?;
+        let on_stage = |stage: crate::Stage| {
+            if let Some(h) = hook {
+                // SAFETY: the caller's contract for `hook` and `context`.
+                unsafe { h(context, stage as u32) }
+            }
+        };
+        let out = crate::register_staged(
+            model,
+            &cap,
+            ws,
+            src,
+            rp,
+            crate::Options::default(),
+            on_stage,
+        )?;
         let c = &out.correspondences;
         let n_corr = c.scores.len();
         let n_coarse = out.coarse.len();

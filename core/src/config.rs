@@ -229,11 +229,14 @@ pub enum Preset {
     GeoTransformerLidar,
     /// The smallest SPEAL layout, for tests (init 8, one self/cross block, N_s 8).
     SpealTiny,
+    /// SPEAL for microcontrollers: 2 × 2 048 points of indoor scans at 8 cm voxels, 4 stages,
+    /// init 8, N_s 16 (blob under 1 MiB in f16, arena under 12 MiB).
+    SpealMicro,
 }
 
 impl Preset {
     /// Every preset.
-    pub const ALL: [Preset; 9] = [
+    pub const ALL: [Preset; 10] = [
         Preset::GeoTransformerKitti,
         Preset::GeoTransformer3DMatch,
         Preset::SpealKitti,
@@ -243,6 +246,7 @@ impl Preset {
         Preset::SpealLidar,
         Preset::GeoTransformerLidar,
         Preset::SpealTiny,
+        Preset::SpealMicro,
     ];
 
     /// Preset name as used on the command line.
@@ -257,6 +261,7 @@ impl Preset {
             Preset::SpealLidar => "speal-lidar",
             Preset::GeoTransformerLidar => "geotransformer-lidar",
             Preset::SpealTiny => "speal-tiny",
+            Preset::SpealMicro => "speal-micro",
         }
     }
 
@@ -288,6 +293,7 @@ impl Preset {
                 c
             }
             Preset::SpealTiny => ModelConfig::speal_tiny(),
+            Preset::SpealMicro => ModelConfig::speal_micro(),
         }
     }
 }
@@ -455,6 +461,44 @@ impl ModelConfig {
         c.skeleton.num_kept = 4;
         c.matching.num_correspondences = 128;
         c.matching.num_points_in_patch = 32;
+        c
+    }
+
+    /// SPEAL for microcontrollers (`speal-micro`): the 3DMatch layout (4 stages, radius 2.5 v,
+    /// neighbour limits `[38, 36, 36, 38]`: the neighbour counts of voxelised surfaces do not
+    /// depend on the voxel) at v = 8 cm, so that an indoor fragment of a few metres holds about
+    /// 2 000 points (3DMatch's redkitchen fragments: 1 800–2 000) and 40–80 superpoints on the
+    /// 64 cm grid; σ_d = σ^s_d = τ = 0.64 m (the superpoint spacing). Backbone init 8 (GroupNorm
+    /// 4), fine 32, coarse 128; transformer 128 → 32 (2 heads) → 32, `[self, cross] × 2`; N_s 16
+    /// (MLP 32, 16; N_cs 16, N_k 8); 64 superpoint correspondences, patches of 32 points; radii
+    /// scaled with the voxel (inlier and positive radii 2 v).
+    pub const fn speal_micro() -> ModelConfig {
+        let mut c = Self::geotransformer_3dmatch();
+        let v = 0.08;
+        c.backbone.init_voxel_size = v;
+        c.backbone.init_radius = 2.5 * v;
+        c.backbone.init_sigma = 2.0 * v;
+        c.backbone.init_dim = 8;
+        c.backbone.group_norm = 4;
+        c.backbone.output_dim = 32;
+        c.transformer.input_dim = 8 << 4;
+        c.transformer.hidden_dim = 32;
+        c.transformer.output_dim = 32;
+        c.transformer.num_heads = 2;
+        c.transformer.blocks = BlockList::self_cross(2);
+        c.transformer.sigma_d = 8.0 * v;
+        c.skeleton.num_skeleton = 16;
+        c.skeleton.sigma_d = 8.0 * v;
+        c.skeleton.spectral_tau = 8.0 * v;
+        c.skeleton.mlp_hidden = [32, 16];
+        c.skeleton.num_correspondences = 16;
+        c.skeleton.num_kept = 8;
+        c.matching.num_correspondences = 64;
+        c.matching.num_points_in_patch = 32;
+        c.registration.acceptance_radius = 2.0 * v;
+        c.training.ground_truth_matching_radius = 2.0 * v;
+        c.training.fine_positive_radius = 2.0 * v;
+        c.training.eval_acceptance_radius = 2.0 * v;
         c
     }
 

@@ -47,5 +47,5 @@ pub mod capi;
 pub use config::{ModelConfig, Preset};
 pub use error::{Error, Result};
 pub use model::Model;
-pub use register::{Options, RegisterOutput, register};
+pub use register::{Options, RegisterOutput, Stage, register, register_staged};
 pub use workspace::{Capacity, workspace_bytes};

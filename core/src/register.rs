@@ -43,6 +43,48 @@ pub struct CloudResults<'w> {
     pub skeleton_feats: &'w [f32],
 }
 
+/// The pipeline's stages in the order [`register_staged`] finishes them (spec §1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Stage {
+    /// Grid subsampling and neighbour tables of every level.
+    Pyramid = 0,
+    /// KPConv-FPN encoder and decoder.
+    Backbone = 1,
+    /// Skeleton Extraction Module (nothing to do without a skeleton branch).
+    Skeleton = 2,
+    /// (Skeleton-aware) geometric transformer.
+    Transformer = 3,
+    /// Superpoint and skeletal matching, the hybrid correspondence set (CDS).
+    Matching = 4,
+    /// Patch optimal transport and local-to-global registration.
+    Registration = 5,
+}
+
+impl Stage {
+    /// Every stage, in pipeline order.
+    pub const ALL: [Stage; 6] = [
+        Stage::Pyramid,
+        Stage::Backbone,
+        Stage::Skeleton,
+        Stage::Transformer,
+        Stage::Matching,
+        Stage::Registration,
+    ];
+
+    /// Lower-case name.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Stage::Pyramid => "pyramid",
+            Stage::Backbone => "backbone",
+            Stage::Skeleton => "skeleton",
+            Stage::Transformer => "transformer",
+            Stage::Matching => "matching",
+            Stage::Registration => "registration",
+        }
+    }
+}
+
 /// What [`register`] returns, borrowed from the arena.
 #[derive(Debug, Clone, Copy)]
 pub struct RegisterOutput<'w> {
@@ -73,6 +115,20 @@ pub fn register<'w>(
     ref_points: &[Point],
     options: Options,
 ) -> Result<RegisterOutput<'w>> {
+    register_staged(model, cap, arena, src, ref_points, options, |_| {})
+}
+
+/// [`register`], calling `on_stage` as each [`Stage`] finishes (firmware reads a cycle
+/// counter there); the results are the same bits as [`register`]'s.
+pub fn register_staged<'w>(
+    model: &Model<'_>,
+    cap: &Capacity,
+    arena: &'w mut [u8],
+    src: &[Point],
+    ref_points: &[Point],
+    options: Options,
+    mut on_stage: impl FnMut(Stage),
+) -> Result<RegisterOutput<'w>> {
     let config = model.config();
     let weights = model.weights();
     let needed = crate::workspace_bytes(config, cap);
@@ -94,6 +150,7 @@ pub fn register<'w>(
         let [keys] = steps.get([layout::KEYS])?;
         pyramid::build::levels_into(config, cap, points, typed(keys)?, ref_points, src)?
     };
+    on_stage(Stage::Pyramid);
     backbone::run(
         config,
         &weights.backbone,
@@ -102,6 +159,7 @@ pub fn register<'w>(
         &mut steps,
         |_, _, _| {},
     )?;
+    on_stage(Stage::Backbone);
     let l = config.num_stages();
     steps.at(head_step(config))?;
     let [fine_b, coarse_b, head] =
@@ -128,6 +186,7 @@ pub fn register<'w>(
         feats: feats_c[c],
     });
     let skeletons = skeleton::extract(config, cap, weights.sem.as_ref(), clouds, carver)?;
+    on_stage(Stage::Skeleton);
     let features: [CloudFeatures<'w>; 2] = transformer::forward(
         config,
         cap,
@@ -138,11 +197,13 @@ pub fn register<'w>(
         carver,
         |_, _, _, _| {},
     )?;
+    on_stage(Stage::Transformer);
     let inputs = [
         MatchInput::from_features(config, fine[0], &features[0])?,
         MatchInput::from_features(config, fine[1], &features[1])?,
     ];
     let m = matching::match_coarse(config, cap, inputs, carver)?;
+    on_stage(Stage::Matching);
     let alpha = registration::alpha(weights)?;
     let fine_clouds = [0, 1].map(|c| FineCloud {
         points: fine[c],
@@ -162,6 +223,7 @@ pub fn register<'w>(
         carver,
         |_| {},
     )?;
+    on_stage(Stage::Registration);
     let results = [0, 1].map(|c| CloudResults {
         nodes: nodes[c],
         fine: fine[c],

@@ -34,6 +34,20 @@ pub const ARENA_ALIGN: usize = 8;
 /// Index type of neighbour tables.
 pub type Index = u32;
 
+/// Stack bytes a firmware should give [`crate::register`] beside the arena: the Cortex-M
+/// firmwares (`host-tests/firmware/`) measure the high-water mark of `speal-micro` on
+/// thumbv7em-none-eabihf (about 94 KiB) and fail above this budget.
+pub const STACK_BUDGET: usize = 128 * 1024;
+
+/// The capacity of the `speal-micro` preset (microcontrollers): 2 048 points per cloud at
+/// level 0, halving per level (an indoor fragment voxelised at 8 cm subsamples 3–4× per level),
+/// its 16 skeleton points, worst-case correspondences.
+pub const MICRO_CAPACITY: Capacity = {
+    let mut c = Capacity::geometric(2048, 2);
+    c.skeleton = 16;
+    c
+};
+
 /// The largest inputs a workspace is planned for. Exceeding any of them at run time returns
 /// [`Error::CapacityExceeded`] naming the resource; nothing is truncated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -35,8 +35,8 @@ pub struct ExportOptions {
 /// What was exported.
 #[derive(Debug, Clone)]
 pub struct ExportSummary {
-    /// Checkpoint file.
-    pub checkpoint: PathBuf,
+    /// Where the weights came from: the checkpoint file, or `initial weights (seed S)`.
+    pub source: String,
     /// Output blob.
     pub output: PathBuf,
     /// `preset NAME` or `config file PATH`.
@@ -57,12 +57,7 @@ impl ExportSummary {
     /// The summary `speal export` prints.
     pub fn report(&self) -> String {
         let mut s = String::new();
-        let _ = writeln!(
-            s,
-            "exported: {} -> {}",
-            self.checkpoint.display(),
-            self.output.display()
-        );
+        let _ = writeln!(s, "exported: {} -> {}", self.source, self.output.display());
         let _ = writeln!(s, "base: {}", self.base);
         let _ = writeln!(s, "config: {}", import::infer::summary(&self.config));
         let _ = writeln!(s, "dtype: {}", self.dtype.name());
@@ -151,8 +146,6 @@ pub fn config_for(
 
 /// Exports `opts.checkpoint` to `opts.output`; see the module documentation.
 pub fn export(opts: &ExportOptions) -> Result<ExportSummary, ExportError> {
-    let ckpt = opts.checkpoint.display().to_string();
-    let out = opts.output.display().to_string();
     let sd = import::read_checkpoint(&opts.checkpoint)?;
     let config = config_for(
         &opts.checkpoint,
@@ -160,10 +153,25 @@ pub fn export(opts: &ExportOptions) -> Result<ExportSummary, ExportError> {
         &opts.base,
         opts.neighbor_limits.as_deref(),
     )?;
-    let bytes = blob_from_state_dict(&sd, &config, opts.dtype).map_err(|e| match e {
-        BlobError::Schema(source) => ExportError::Import(ImportError::Schema {
-            path: ckpt.clone(),
-            source: Box::new(source),
+    let source = opts.checkpoint.display().to_string();
+    write_blob(&sd, &source, &config, &opts.base, opts.dtype, &opts.output)
+}
+
+/// Writes the blob of `config` holding `sd` (weights from `source`, as messages name it) to
+/// `output` and re-opens it as a self-check; [`export`]'s second half.
+pub fn write_blob(
+    sd: &StateDict,
+    source: &str,
+    config: &ModelConfig,
+    base: &BaseConfig,
+    dtype: DType,
+    output: &Path,
+) -> Result<ExportSummary, ExportError> {
+    let out = output.display().to_string();
+    let bytes = blob_from_state_dict(sd, config, dtype).map_err(|e| match e {
+        BlobError::Schema(source_error) => ExportError::Import(ImportError::Schema {
+            path: source.to_string(),
+            source: Box::new(source_error),
         }),
         BlobError::Write(source) => ExportError::Encode {
             path: out.clone(),
@@ -174,22 +182,22 @@ pub fn export(opts: &ExportOptions) -> Result<ExportSummary, ExportError> {
         path: out.clone(),
         source,
     };
-    std::fs::write(&opts.output, &bytes).map_err(io)?;
-    let written = AlignedBytes::read(&opts.output).map_err(io)?;
+    std::fs::write(output, &bytes).map_err(io)?;
+    let written = AlignedBytes::read(output).map_err(io)?;
     let model = match Model::open(written.as_slice()) {
         Ok(m) => m,
         Err(error) => {
             // Leave no blob behind that the engine refuses.
-            let _ = std::fs::remove_file(&opts.output);
+            let _ = std::fs::remove_file(output);
             return Err(ExportError::SelfCheck { path: out, error });
         }
     };
     Ok(ExportSummary {
-        checkpoint: opts.checkpoint.clone(),
-        output: opts.output.clone(),
-        base: opts.base.describe(),
+        source: source.to_string(),
+        output: output.to_path_buf(),
+        base: base.describe(),
         config: *model.config(),
-        dtype: opts.dtype,
+        dtype,
         tensor_count: model.tensor_count(),
         parameter_count: model.parameter_count(),
         blob_bytes: written.as_slice().len(),

@@ -127,6 +127,12 @@ impl ModelInfo {
             self.workspace_bytes,
             self.workspace_bytes - points
         );
+        let _ = writeln!(
+            s,
+            "stack bytes: {} beside the workspace (the budget measured on Cortex-M4F/M7 with \
+             speal-micro)",
+            workspace::STACK_BUDGET
+        );
         for (i, r) in workspace::regions(c, &self.capacity).enumerate() {
             let level = r.level.map(|l| format!("[{l}]")).unwrap_or_default();
             let phase = format!("{:?}", r.phase).to_lowercase();
@@ -156,7 +162,7 @@ impl ModelInfo {
             s,
             "#ifndef SPEAL_MODEL_CONFIG_H\n#define SPEAL_MODEL_CONFIG_H\n"
         );
-        let defs: [(&str, u64); 9] = [
+        let defs: [(&str, u64); 10] = [
             ("SPEAL_MODEL_NUM_STAGES", c.num_stages() as u64),
             ("SPEAL_MODEL_NUM_SKELETON", c.skeleton.num_skeleton as u64),
             ("SPEAL_MODEL_COARSE_CHANNELS", c.coarse_channels() as u64),
@@ -166,6 +172,7 @@ impl ModelInfo {
             ("SPEAL_CAPACITY_POINTS", self.capacity.points as u64),
             ("SPEAL_CAPACITY_SKELETON", self.capacity.skeleton as u64),
             ("SPEAL_WORKSPACE_BYTES", self.workspace_bytes as u64),
+            ("SPEAL_MODEL_STACK_BYTES", workspace::STACK_BUDGET as u64),
         ];
         for (name, v) in defs {
             let _ = writeln!(s, "#define {name} {v}u");

@@ -174,11 +174,17 @@ struct EvalArgs {
 
 #[derive(Args)]
 #[command(group(ArgGroup::new("base").required(true).args(["preset", "config"])))]
+#[command(group(ArgGroup::new("weights").required(true).args(["from", "init"])))]
 struct ExportArgs {
     /// Checkpoint: PyTorch (.pth, .pth.tar; a state dict or {'model': state_dict, ...}) or
     /// safetensors.
     #[arg(long, value_name = "CKPT")]
-    from: PathBuf,
+    from: Option<PathBuf>,
+    /// No checkpoint: the initial weights `speal train` starts from (the official
+    /// initialisation, facts §2–§5) drawn from SEED, e.g. to size or test firmware before a
+    /// model is trained.
+    #[arg(long, value_name = "SEED")]
+    init: Option<u64>,
     /// Preset for what the checkpoint's shapes cannot tell (GroupNorm groups, radii, heads,
     /// neighbour limits, matching and registration parameters).
     #[arg(long, value_name = "NAME", value_parser = preset_names())]
@@ -353,17 +359,24 @@ fn run_export(a: ExportArgs) -> ExitCode {
         // clap requires exactly one of --preset (a known name) and --config.
         (None, None) => return ExitCode::from(EXIT_USAGE),
     };
-    let opts = ExportOptions {
-        checkpoint: a.from,
-        base,
-        neighbor_limits: a.neighbor_limits,
-        dtype: match a.dtype {
-            DtypeArg::F32 => DType::F32,
-            DtypeArg::F16 => DType::F16,
-        },
-        output: a.output,
+    let dtype = match a.dtype {
+        DtypeArg::F32 => DType::F32,
+        DtypeArg::F16 => DType::F16,
     };
-    match export::export(&opts) {
+    let done = match (a.from, a.init) {
+        (Some(checkpoint), _) => export::export(&ExportOptions {
+            checkpoint,
+            base,
+            neighbor_limits: a.neighbor_limits,
+            dtype,
+            output: a.output,
+        })
+        .map_err(|e| e.to_string()),
+        (None, Some(seed)) => export_initial(seed, &base, a.neighbor_limits, dtype, &a.output),
+        // clap requires exactly one of --from and --init.
+        (None, None) => return ExitCode::from(EXIT_USAGE),
+    };
+    match done {
         Ok(summary) => {
             print!("{}", summary.report());
             ExitCode::SUCCESS
@@ -373,6 +386,39 @@ fn run_export(a: ExportArgs) -> ExitCode {
             ExitCode::from(EXIT_FAILURE)
         }
     }
+}
+
+/// `speal export --init SEED`: the trainer's initial weights of `base` as a blob.
+#[cfg(feature = "train")]
+fn export_initial(
+    seed: u64,
+    base: &BaseConfig,
+    neighbor_limits: Option<Vec<u16>>,
+    dtype: DType,
+    output: &std::path::Path,
+) -> Result<export::ExportSummary, String> {
+    let source = format!("initial weights (seed {seed})");
+    let sd = speal_trainer::train::init::initial_state(&base.config(), seed)
+        .map_err(|e| format!("{}: {e}", base.describe()))?;
+    let config = export::config_for(
+        std::path::Path::new(&source),
+        &sd,
+        base,
+        neighbor_limits.as_deref(),
+    )
+    .map_err(|e| e.to_string())?;
+    export::write_blob(&sd, &source, &config, base, dtype, output).map_err(|e| e.to_string())
+}
+
+#[cfg(not(feature = "train"))]
+fn export_initial(
+    _: u64,
+    _: &BaseConfig,
+    _: Option<Vec<u16>>,
+    _: DType,
+    _: &std::path::Path,
+) -> Result<export::ExportSummary, String> {
+    Err("--init needs the trainer: this speal was built without the `train` feature".into())
 }
 
 /// A level divisor `num/den` from `N`, `N.D` or `N/D`.

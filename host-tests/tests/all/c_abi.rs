@@ -50,6 +50,28 @@ fn headers_are_current() {
     }
 }
 
+/// The C firmware's sizes (`host-tests/firmware/data/micro_model.h`) are what `speal info
+/// --max-points 2048 --max-skeleton 16 --c-header` writes for its blob now.
+#[test]
+fn firmware_header_is_current() {
+    let data = workspace_root().join("host-tests/firmware/data");
+    let info = speal_exporter::info::inspect(
+        &data.join("micro.speal"),
+        speal_core::workspace::MICRO_CAPACITY,
+    )
+    .unwrap();
+    let fresh = info.c_header();
+    let path = data.join("micro_model.h");
+    if std::env::var_os("SPEAL_BLESS").is_some() {
+        std::fs::write(&path, &fresh).unwrap();
+    }
+    assert!(
+        std::fs::read_to_string(&path).unwrap_or_default() == fresh,
+        "micro_model.h is stale; regenerate with `speal info host-tests/firmware/data/micro.speal \
+         --max-points 2048 --max-skeleton 16 --c-header host-tests/firmware/data/micro_model.h`"
+    );
+}
+
 /// Builds `libspeal.a` in its own target directory (the outer cargo holds the main one):
 /// the debug build of the no_std engine, or (`hosted`) the release build with the engine's
 /// `std` feature, which runs the same kernels as the Rust API in these tests.

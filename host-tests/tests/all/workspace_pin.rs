@@ -47,6 +47,30 @@ fn preset_workspace_bytes_are_pinned() {
     }
 }
 
+/// `speal-micro` on a microcontroller: its f16 blob fits 1 MiB of flash, its arena at
+/// [`workspace::MICRO_CAPACITY`] (2 × 2 048 points, levels halving) fits 12 MiB, and the
+/// stack budget the firmwares check is 128 KiB (they measure 96 488 bytes in Rust, 50 652 in
+/// C). With every level at 2 048 points (no subsampling assumed) the arena would be 13.6 MB.
+#[test]
+fn micro_preset_fits_a_microcontroller() {
+    use speal_core::tensor::DType;
+    let c = Preset::SpealMicro.config();
+    let blob = speal_exporter::blob::random_blob(&c, DType::F16, 1).unwrap();
+    let arena = workspace_bytes(&c, &workspace::MICRO_CAPACITY);
+    let flat = Capacity {
+        skeleton: 16,
+        ..Capacity::for_points(2048)
+    };
+    assert_eq!(
+        (blob.len(), arena, workspace_bytes(&c, &flat)),
+        (317_698, 3_326_784, 13_565_760)
+    );
+    assert!(blob.len() <= 1 << 20 && arena <= 12 << 20);
+    assert_eq!(workspace::STACK_BUDGET, 128 << 10);
+    let levels: Vec<u32> = (0..4).map(|s| workspace::MICRO_CAPACITY.level(s)).collect();
+    assert_eq!(levels, [2048, 1024, 512, 256]);
+}
+
 /// The greedy plan is never below the bytes live at its busiest step (a bound no plan
 /// beats), and for the KITTI layout it reaches it.
 #[test]

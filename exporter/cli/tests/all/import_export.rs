@@ -849,8 +849,50 @@ fn usage_errors_exit_2() {
             "-o",
             "x.speal",
         ],
+        // A checkpoint and initial weights at once.
+        vec![
+            "export",
+            "--from",
+            c,
+            "--init",
+            "1",
+            "--preset",
+            "speal-micro",
+            "-o",
+            "x.speal",
+        ],
     ] {
         let o = run(&args);
         assert_eq!(o.status.code(), Some(2), "{args:?}: {}", text(&o.stderr));
     }
+}
+
+/// `--init SEED`: the trainer's initial weights, the same bytes for the same seed, other bytes
+/// for another seed, in the preset's configuration.
+#[test]
+fn init_exports_the_initial_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let export = |seed: &str, name: &str| {
+        let out = dir.path().join(name);
+        let o = run(&[
+            "export",
+            "--init",
+            seed,
+            "--preset",
+            "speal-micro",
+            "--dtype",
+            "f16",
+            "-o",
+            path_str(&out),
+        ]);
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        assert!(text(&o.stdout).contains(&format!("initial weights (seed {seed})")));
+        std::fs::read(out).unwrap()
+    };
+    let (a, b, c) = (export("1", "a.speal"), export("1", "b.speal"), export("2", "c.speal"));
+    assert_eq!(a, b);
+    assert_ne!(a, c);
+    let bytes = AlignedBytes::copy_from(&a);
+    let blob = Blob::parse(bytes.as_slice()).unwrap();
+    assert_eq!(*blob.config(), Preset::SpealMicro.config());
 }
