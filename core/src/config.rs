@@ -628,6 +628,11 @@ impl ModelConfig {
         if t.blocks.len == 0 || t.blocks.len as usize > MAX_BLOCKS {
             return bad("transformer.blocks");
         }
+        // The structure embeddings E (and E′) are computed for the self-attention blocks: a
+        // cross block before any self block would read them unset (facts §4.3, spec §3.4).
+        if t.blocks.as_slice().first() != Some(&BlockKind::SelfAttention) {
+            return bad("transformer.blocks");
+        }
         if !pos(t.sigma_d) {
             return bad("transformer.sigma_d");
         }
@@ -733,6 +738,22 @@ mod tests {
         let c = ModelConfig::geotransformer_3dmatch();
         assert_eq!(c.coarse_channels(), 1024);
         assert_eq!(c.radius(3), 0.5);
+    }
+
+    #[test]
+    fn a_cross_block_before_any_self_block_is_refused() {
+        let mut c = ModelConfig::speal_kitti();
+        c.transformer.blocks.kinds[0] = BlockKind::CrossAttention;
+        assert_eq!(
+            c.validate(),
+            Err(Error::InvalidConfig {
+                field: "transformer.blocks"
+            })
+        );
+        c.transformer.blocks.kinds[1] = BlockKind::SelfAttention;
+        assert!(c.validate().is_err());
+        c.transformer.blocks.kinds[0] = BlockKind::SelfAttention;
+        assert_eq!(c.validate(), Ok(()));
     }
 
     #[test]

@@ -44,7 +44,10 @@ fn encode(transform: &[f32; 16], inliers: u32) -> Vec<u8> {
 /// `data/gt.txt`: 4 × 4 row-major.
 fn ground_truth() -> [[f64; 4]; 4] {
     let text = std::fs::read_to_string(data().join("gt.txt")).unwrap();
-    let v: Vec<f64> = text.split_whitespace().map(|w| w.parse().unwrap()).collect();
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(|w| w.parse().unwrap())
+        .collect();
     core::array::from_fn(|r| core::array::from_fn(|c| v[4 * r + c]))
 }
 

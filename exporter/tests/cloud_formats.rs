@@ -1049,3 +1049,52 @@ fn xyz_bad_line_is_an_error_with_its_line_number() {
     let binary = write(&dir, "binary.xyz", b"1 2 3\n\xff\xfe\x00\n");
     assert!(read_err(&binary).contains("line 2"));
 }
+
+/// A LAS 1.4 extended VLR whose 64-bit length exceeds the file is refused before the `las`
+/// crate allocates it (found by the `cloud_read` fuzz target: a 400-byte file made it
+/// allocate gigabytes).
+#[test]
+fn las_extended_vlr_longer_than_the_file_is_an_error() {
+    use las::{Builder, Point, Writer};
+    let dir = tmp();
+    let path = dir.path().join("evlr.las");
+    let header = Builder::from((1, 4)).into_header().expect("las 1.4 header");
+    let mut writer = Writer::from_path(&path, header).expect("las writer");
+    writer
+        .write_point(Point {
+            x: 1.0,
+            y: 2.0,
+            z: 3.0,
+            ..Default::default()
+        })
+        .expect("write point");
+    writer.close().expect("close");
+    let mut bytes = std::fs::read(&path).unwrap();
+    let start = bytes.len() as u64;
+    // An EVLR header (reserved, user id, record id, length, description) claiming 2^40 bytes.
+    bytes.extend_from_slice(&[0; 20]);
+    bytes.extend_from_slice(&(1u64 << 40).to_le_bytes());
+    bytes.extend_from_slice(&[0; 32]);
+    bytes[235..243].copy_from_slice(&start.to_le_bytes());
+    bytes[243..247].copy_from_slice(&1u32.to_le_bytes());
+    std::fs::write(&path, &bytes).unwrap();
+    let msg = read_err(&path);
+    assert!(msg.contains("extended VLR"), "{msg}");
+}
+
+/// An `.npy` header nested past any NumPy header is refused before the Python-literal parser
+/// sees it (found by the `cloud_read` fuzz target: `{{{…` backtracked for minutes).
+#[test]
+fn npy_deeply_nested_header_is_an_error() {
+    let dir = tmp();
+    let text = format!("{}'descr': '<f4', 'shape': (1, 3), }}", "{".repeat(90));
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    bytes.extend_from_slice(&(text.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(text.as_bytes());
+    bytes.extend_from_slice(&[0; 12]);
+    let path = write(&dir, "nested.npy", &bytes);
+    let start = std::time::Instant::now();
+    let msg = read_err(&path);
+    assert!(msg.contains("nests brackets"), "{msg}");
+    assert!(start.elapsed().as_secs() < 5);
+}

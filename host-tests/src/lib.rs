@@ -85,8 +85,9 @@ pub fn arb_config() -> impl Strategy<Value = ModelConfig> {
                 t.num_heads = heads as u8;
                 t.hidden_dim = 2 * half * heads as u16;
                 t.output_dim = 3 * out;
+                // The first block is self-attention (the configuration requires it).
                 let mut kinds = [BlockKind::SelfAttention; MAX_BLOCKS];
-                for (k, &cross) in kinds.iter_mut().zip(&blocks) {
+                for (k, &cross) in kinds.iter_mut().zip(&blocks).skip(1) {
                     if cross {
                         *k = BlockKind::CrossAttention;
                     }

@@ -3,7 +3,7 @@
 use heapless::Vec;
 
 use crate::config::{MAX_STAGES, ModelConfig};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::model::layers::{Linear, Norm};
 use crate::model::schema::{Scope, TensorKey, TensorSource};
 use crate::tensor::{Shape, TensorView};
@@ -185,29 +185,29 @@ impl<'a> BackboneWeights<'a> {
                 block: b,
             };
             let out = config.stage_channels(s);
+            // At most three blocks per stage by construction: a full vector is a bug.
             let push = |blocks: &mut Vec<EncoderBlock<'a>, 3>, b: EncoderBlock<'a>| {
-                // At most three blocks per stage by construction.
-                let _ = blocks.push(b);
+                blocks.push(b).map_err(|_| Error::Internal)
             };
             if s == 0 {
                 let init = config.backbone.init_dim as usize;
                 let kpconv =
                     KpConv::load(src, scope(0), k, config.backbone.input_dim as usize, init)?;
                 let norm = Norm::load(src, scope(0), ("norm.norm.weight", "norm.norm.bias"), init)?;
-                push(&mut blocks, EncoderBlock::Conv(ConvBlock { kpconv, norm }));
+                push(&mut blocks, EncoderBlock::Conv(ConvBlock { kpconv, norm }))?;
                 let r = ResidualBlock::load(src, scope(1), k, init, out, false)?;
-                push(&mut blocks, EncoderBlock::Residual(r));
+                push(&mut blocks, EncoderBlock::Residual(r))?;
             } else {
                 let inp = config.stage_channels(s - 1);
                 let r = ResidualBlock::load(src, scope(0), k, inp, inp, true)?;
-                push(&mut blocks, EncoderBlock::Residual(r));
+                push(&mut blocks, EncoderBlock::Residual(r))?;
                 let r = ResidualBlock::load(src, scope(1), k, inp, out, false)?;
-                push(&mut blocks, EncoderBlock::Residual(r));
+                push(&mut blocks, EncoderBlock::Residual(r))?;
                 let r = ResidualBlock::load(src, scope(2), k, out, out, false)?;
-                push(&mut blocks, EncoderBlock::Residual(r));
+                push(&mut blocks, EncoderBlock::Residual(r))?;
             }
-            // num_stages ≤ MAX_STAGES was validated.
-            let _ = encoder.push(blocks);
+            // num_stages ≤ MAX_STAGES was validated: a full vector is a bug.
+            encoder.push(blocks).map_err(|_| Error::Internal)?;
         }
         let mut decoder = Vec::new();
         for s in (1..l - 1).rev() {
@@ -220,7 +220,7 @@ impl<'a> BackboneWeights<'a> {
                 config.stage_channels(s)
             };
             let u = Unary::load(src, scope, unary_names!(""), inp, out, !last)?;
-            let _ = decoder.push(u);
+            decoder.push(u).map_err(|_| Error::Internal)?;
         }
         Ok(BackboneWeights { encoder, decoder })
     }

@@ -240,5 +240,22 @@ mod tests {
         for (x, y) in c1.iter().zip(&c2) {
             assert!((x - y).abs() <= 1e-4 * y.abs().max(1.0), "{x} vs {y}");
         }
+        // Both against a naive triple loop in f64 (without `std` the entry point is the
+        // portable kernel, so the comparison above is with itself).
+        for i in 0..m {
+            for j in 0..n {
+                let dot: f64 = (0..k)
+                    .map(|p| a[i * k + p] as f64 * b[p * n + j] as f64)
+                    .sum();
+                let want = 2.0 * dot + 0.5;
+                for (name, c) in [("entry point", &c1), ("portable kernel", &c2)] {
+                    let got = c[i * n + j] as f64;
+                    assert!(
+                        (got - want).abs() <= 1e-5 * want.abs().max(1.0),
+                        "{name} at ({i}, {j}): {got} against the naive {want}"
+                    );
+                }
+            }
+        }
     }
 }

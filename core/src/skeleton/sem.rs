@@ -120,12 +120,14 @@ pub fn extract<'w>(
             .then_some(())
             .ok_or(Error::Internal)?;
         let wb: &'w [f32] = wb;
-        let _ = result.push(Skeleton {
-            points: skel,
-            radii: rad,
-            feats: fs,
-            weights: wb,
-        });
+        result
+            .push(Skeleton {
+                points: skel,
+                radii: rad,
+                feats: fs,
+                weights: wb,
+            })
+            .map_err(|_| Error::Internal)?;
     }
     let b = result.pop().ok_or(Error::Internal)?;
     let a = result.pop().ok_or(Error::Internal)?;

@@ -228,7 +228,7 @@ pub fn forward<'w>(
             )?;
         }
         observe(Observed::InProj, ids[c], &x[..l * d], d);
-        let _ = tok_views.push(tok);
+        tok_views.push(tok).map_err(|_| Error::Internal)?;
     }
 
     // Geometry of both clouds, then the embedder (tables span both).
@@ -355,11 +355,12 @@ pub fn forward<'w>(
         )?;
         observe(Observed::OutProj, ids[c], f, out_dim);
         l2_normalise_rows(f, out_dim);
-        let _ = outs.push(CloudFeatures {
+        outs.push(CloudFeatures {
             tokens: tok_views[c],
             superpoints: clouds[c].points.len(),
             feats: f,
-        });
+        })
+        .map_err(|_| Error::Internal)?;
     }
     let b = outs.pop().ok_or(Error::Internal)?;
     let a = outs.pop().ok_or(Error::Internal)?;

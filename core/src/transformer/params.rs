@@ -4,7 +4,7 @@
 use heapless::Vec;
 
 use crate::config::{BlockKind, MAX_BLOCKS, ModelConfig};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::model::layers::{Linear, Norm};
 use crate::model::schema::{Scope, TensorKey, TensorSource};
 use crate::tensor::{Shape, TensorView};
@@ -225,8 +225,8 @@ impl<'a> TransformerWeights<'a> {
                 )?,
                 output_norm: Norm::load(src, s, ("output.norm.weight", "output.norm.bias"), d)?,
             };
-            // blocks.len ≤ MAX_BLOCKS was validated.
-            let _ = layers.push(layer);
+            // blocks.len ≤ MAX_BLOCKS was validated: a full vector is a bug.
+            layers.push(layer).map_err(|_| Error::Internal)?;
         }
         let out_proj = lin(
             src,

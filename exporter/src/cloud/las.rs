@@ -2,7 +2,9 @@
 //!
 //! Before a LAZ file reaches the decompressor, its LASzip description and chunk table
 //! header are checked here: the decompressor trusts them and would otherwise panic or
-//! attempt huge allocations on a damaged file.
+//! attempt huge allocations on a damaged file. The same holds for the first extended VLR of
+//! LAS 1.4, whose 64-bit length the `las` crate allocates before reading: it must fit in the
+//! file.
 
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
@@ -13,13 +15,21 @@ use super::{CloudError, CloudFormat, Input, PointSink};
 
 const FORMAT: CloudFormat = CloudFormat::Las;
 
-/// Points decoded per batch, so a header's point count never sizes an allocation.
+/// Points decoded per batch at most, so a header's point count never sizes an allocation.
 const BATCH: u64 = 1 << 16;
+/// Bytes of raw records per batch at most: the `las` crate sizes its read buffer as points ×
+/// record length, and a damaged header may declare 64 KiB records (found by fuzzing: a
+/// 376-byte file made it allocate 2.6 GB).
+const BATCH_BYTES: u64 = 16 << 20;
 
 pub(crate) fn read(input: Input<'_>) -> Result<PointSink, CloudError> {
     let path = input.path;
     let malformed = |e: las::Error| CloudError::malformed(path, FORMAT, e.to_string());
     let mut file = BufReader::new(input.file);
+    check_evlr(&mut file, input.len)
+        .map_err(|reason| CloudError::malformed(path, FORMAT, reason))?;
+    file.seek(SeekFrom::Start(0))
+        .map_err(|e| CloudError::io(path, e))?;
     let header = Header::new(&mut file).map_err(malformed)?;
     if header.point_format().is_compressed {
         let data_start = file
@@ -35,8 +45,12 @@ pub(crate) fn read(input: Input<'_>) -> Result<PointSink, CloudError> {
     let declared = reader.header().number_of_points();
     let mut sink = PointSink::with_capacity(usize::try_from(declared).unwrap_or(0));
     let mut batch = PointDataBuilder::new().for_header(reader.header()).build();
+    let record = u64::from(reader.header().point_format().len()).max(1);
+    let per_batch = (BATCH_BYTES / record).clamp(1, BATCH);
     loop {
-        let n = reader.fill_points(BATCH, &mut batch).map_err(malformed)?;
+        let n = reader
+            .fill_points(per_batch, &mut batch)
+            .map_err(malformed)?;
         if n == 0 {
             break;
         }
@@ -46,6 +60,63 @@ pub(crate) fn read(input: Input<'_>) -> Result<PointSink, CloudError> {
         }
     }
     Ok(sink)
+}
+
+/// Bytes of an extended VLR's header: reserved u16, user id [u8; 16], record id u16, record
+/// length u64, description [u8; 32].
+const EVLR_HEADER: u64 = 60;
+
+/// Checks what the `las` crate computes from the raw header without checking: the end of the
+/// point records (offset + count × record length, which overflowed in its arithmetic on a
+/// fuzzed header) and the first extended VLR (LAS 1.4), header and record, inside the file.
+fn check_evlr(file: &mut BufReader<File>, file_len: u64) -> Result<(), String> {
+    let raw = las::raw::Header::read_from(&mut *file).map_err(|e| e.to_string())?;
+    // The point count as the crate takes it: the legacy field, else the 64-bit one.
+    let legacy = u64::from(raw.number_of_point_records);
+    let count = match raw.large_file {
+        Some(lf) if legacy == 0 => lf.number_of_point_records,
+        _ => legacy,
+    };
+    let record = u64::from(raw.point_data_record_length);
+    if count
+        .checked_mul(record)
+        .and_then(|b| b.checked_add(u64::from(raw.offset_to_point_data)))
+        .is_none()
+    {
+        return Err(format!(
+            "the header declares {count} points of {record} bytes, more than any file holds"
+        ));
+    }
+    let Some(evlr) = raw.evlr else {
+        return Ok(());
+    };
+    let start = evlr.start_of_first_evlr;
+    if evlr.number_of_evlrs == 0 {
+        return Ok(());
+    }
+    let past = || {
+        format!("the extended VLR at byte {start} lies past the end of the {file_len}-byte file")
+    };
+    if start
+        .checked_add(EVLR_HEADER)
+        .is_none_or(|end| end > file_len)
+    {
+        return Err(past());
+    }
+    file.seek(SeekFrom::Start(start + 20))
+        .map_err(|e| e.to_string())?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(|e| e.to_string())?;
+    let len = u64::from_le_bytes(len);
+    if (start + EVLR_HEADER)
+        .checked_add(len)
+        .is_none_or(|end| end > file_len)
+    {
+        return Err(format!(
+            "the extended VLR at byte {start} declares {len} bytes in a {file_len}-byte file"
+        ));
+    }
+    Ok(())
 }
 
 /// Checks what the LAZ decompressor takes on trust: a non-empty item list whose sizes add

@@ -12,6 +12,7 @@ pub(crate) fn read(input: Input<'_>) -> Result<PointSink, CloudError> {
     let malformed = |reason: String| CloudError::malformed(path, FORMAT, reason);
     let unsupported = |reason: String| CloudError::unsupported(path, FORMAT, reason);
 
+    check_nesting(&bytes).map_err(malformed)?;
     check_shape_fits(&bytes).map_err(malformed)?;
     let mut data = bytes.as_slice();
     let header = NpyHeader::from_reader(&mut data).map_err(|e| malformed(e.to_string()))?;
@@ -84,6 +85,39 @@ pub(crate) fn read(input: Input<'_>) -> Result<PointSink, CloudError> {
     Ok(sink)
 }
 
+/// Deepest bracket nesting a header may have: a NumPy header is a dict holding a shape tuple
+/// (depth 2), or a structured dtype's list of tuples (depth 4).
+const MAX_NESTING: usize = 8;
+
+/// Rejects headers nested deeper than [`MAX_NESTING`] before the Python-literal parser (ours
+/// and `npyz`'s) sees them: it backtracks exponentially on nested brackets (found by
+/// fuzzing: a 118-byte header of `{{{…` ran for minutes).
+fn check_nesting(bytes: &[u8]) -> Result<(), String> {
+    let Some((text, _)) = header_text(bytes) else {
+        return Ok(());
+    };
+    let (mut depth, mut deepest, mut quote) = (0usize, 0usize, None);
+    for &b in text {
+        match (quote, b) {
+            (Some(q), _) if b == q => quote = None,
+            (Some(_), _) => {}
+            (None, b'\'' | b'"') => quote = Some(b),
+            (None, b'{' | b'[' | b'(') => {
+                depth += 1;
+                deepest = deepest.max(depth);
+            }
+            (None, b'}' | b']' | b')') => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+    }
+    if deepest > MAX_NESTING {
+        return Err(format!(
+            "header nests brackets {deepest} deep (a NumPy header nests at most {MAX_NESTING})"
+        ));
+    }
+    Ok(())
+}
+
 /// Rejects headers whose shape multiplies past `u64` (which `npyz` does not check).
 ///
 /// Only that one condition is decided here; any other header problem is left to `npyz`,
@@ -123,8 +157,9 @@ fn check_shape_fits(bytes: &[u8]) -> Result<(), String> {
     Ok(())
 }
 
-/// The entries of an `.npy` header dictionary, if the header parses.
-fn header_dict(bytes: &[u8]) -> Option<Vec<(py_literal::Value, py_literal::Value)>> {
+/// The header text of an `.npy` file: as many bytes as it declares or what there is, and
+/// whether that is all it declares.
+fn header_text(bytes: &[u8]) -> Option<(&[u8], bool)> {
     let rest = bytes.strip_prefix(b"\x93NUMPY")?;
     let (&major, rest) = rest.split_first()?;
     let (_minor, rest) = rest.split_first()?;
@@ -135,7 +170,16 @@ fn header_dict(bytes: &[u8]) -> Option<Vec<(py_literal::Value, py_literal::Value
         let (len, rest) = rest.split_first_chunk::<4>()?;
         (usize::try_from(u32::from_le_bytes(*len)).ok()?, rest)
     };
-    let text = std::str::from_utf8(rest.get(..len)?).ok()?;
+    Some((&rest[..len.min(rest.len())], len <= rest.len()))
+}
+
+/// The entries of an `.npy` header dictionary, if the header is complete and parses.
+fn header_dict(bytes: &[u8]) -> Option<Vec<(py_literal::Value, py_literal::Value)>> {
+    let (text, complete) = header_text(bytes)?;
+    if !complete {
+        return None;
+    }
+    let text = std::str::from_utf8(text).ok()?;
     match text.trim_end().parse::<py_literal::Value>().ok()? {
         py_literal::Value::Dict(entries) => Some(entries),
         _ => None,

@@ -296,3 +296,75 @@ fn register_failures_name_the_file() {
     let err = stderr(&out);
     assert!(err.contains("tiny.xyz"), "{err}");
 }
+
+/// Determinism (run to run, process to process): the library gives the same bits twice in one
+/// process, and two `speal register --json` processes write the same bytes once the timings
+/// are removed, the dump files included.
+#[test]
+fn register_is_deterministic_across_runs_and_processes() {
+    let blob = AlignedBytes::copy_from(&golden_blob());
+    let model = Model::open(blob.as_slice()).unwrap();
+    let (r, s) = (
+        read_cloud(&input("ref.npy")).unwrap().points,
+        read_cloud(&input("src.npy")).unwrap().points,
+    );
+    let cap = Capacity::for_points(r.len().max(s.len()) as u32);
+    let bits = || {
+        let mut arena = vec![0u64; workspace_bytes(model.config(), &cap).div_ceil(8)];
+        let arena = bytemuck::cast_slice_mut::<u64, u8>(&mut arena);
+        let out = register(&model, &cap, arena, &s, &r, Options::default()).unwrap();
+        let t: Vec<u32> = out
+            .transform
+            .iter()
+            .flatten()
+            .map(|v| v.to_bits())
+            .collect();
+        let c: Vec<u32> = out
+            .correspondences
+            .scores
+            .iter()
+            .map(|v| v.to_bits())
+            .collect();
+        (t, c, out.inliers)
+    };
+    assert_eq!(bits(), bits());
+
+    let dir = tempfile::tempdir().unwrap();
+    let model_path = dir.path().join("m.speal");
+    std::fs::write(&model_path, blob.as_slice()).unwrap();
+    let run = |k: usize| {
+        let json = dir.path().join(format!("out{k}.json"));
+        let dump = dir.path().join(format!("d{k}"));
+        let out = speal()
+            .arg("register")
+            .arg("--model")
+            .arg(&model_path)
+            .arg(input("src.npy"))
+            .arg(input("ref.npy"))
+            .arg("--json")
+            .arg(&json)
+            .arg("--dump")
+            .arg(&dump)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+        let mut doc: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        doc.as_object_mut().unwrap().remove("time");
+        let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(&dump)
+            .unwrap()
+            .map(|e| {
+                let p = e.unwrap().path();
+                (
+                    p.file_name().unwrap().to_string_lossy().into_owned(),
+                    std::fs::read(&p).unwrap(),
+                )
+            })
+            .collect();
+        files.sort();
+        (serde_json::to_vec(&doc).unwrap(), files)
+    };
+    let (a, b) = (run(0), run(1));
+    assert!(a.0 == b.0, "the JSON differs beyond its timings");
+    assert!(!a.1.is_empty() && a.1 == b.1, "the dump files differ");
+}

@@ -889,7 +889,11 @@ fn init_exports_the_initial_weights() {
         assert!(text(&o.stdout).contains(&format!("initial weights (seed {seed})")));
         std::fs::read(out).unwrap()
     };
-    let (a, b, c) = (export("1", "a.speal"), export("1", "b.speal"), export("2", "c.speal"));
+    let (a, b, c) = (
+        export("1", "a.speal"),
+        export("1", "b.speal"),
+        export("2", "c.speal"),
+    );
     assert_eq!(a, b);
     assert_ne!(a, c);
     let bytes = AlignedBytes::copy_from(&a);

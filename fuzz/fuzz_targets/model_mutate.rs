@@ -1,0 +1,4 @@
+//! libFuzzer entry of [`speal_fuzz::model_mutate`].
+#![no_main]
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| speal_fuzz::model_mutate(data));
