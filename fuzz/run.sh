@@ -23,7 +23,8 @@ for t in "${TARGETS[@]}"; do
     mkdir -p "$corpus"
     log=$ROOT/target/fuzz-$t.log
     echo "fuzzing $t for ${SECONDS_EACH} s" >&2
-    if cargo +nightly fuzz run --features fuzz --release "$t" "$corpus" "$FUZZ/seeds/$t" -- \
+    # --debug-assertions: overflow checks on; a wrap is a finding.
+    if cargo +nightly fuzz run --features fuzz --release --debug-assertions "$t" "$corpus" "$FUZZ/seeds/$t" -- \
         -max_total_time="$SECONDS_EACH" -timeout=20 -rss_limit_mb=4096 -max_len=65536 \
         -print_final_stats=1 >"$log" 2>&1; then
         execs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -1)

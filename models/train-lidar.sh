@@ -2,8 +2,9 @@
 # Trains, or resumes, the LiDAR models on the synthetic KITTI-like and cross-source training
 # sets: `speal-lidar` (run `speal`) and its GeoTransformer ablation
 # `geotransformer-lidar` (run `geo`), same data, options and seed; gravity-aligned rotation
-# augmentation (any heading, tilts within 5°; the runs used the official any-attitude draw
-# before steps 1942 / 1634).
+# augmentation (any heading, tilts within 5°), at most 8 000 points per cloud (the training
+# step's budget is measured there). Both runs restarted from step 0 when the layout became
+# the present one (backbone init 8, patches of 32: a step under 2 s).
 #
 #   models/train-lidar.sh data                 generate the data into $DATA (deterministic)
 #   models/train-lidar.sh speal|geo [--resume] train in $RUNS/<run> (one thread each: run both)
@@ -60,7 +61,7 @@ PY
 speal | geo)
     run=$1; shift
     exec "$SPEAL" train --preset "$(preset $run)" --dataset "$DATA/train" --val "$DATA/val" \
-        --out "$RUNS/$run" --steps 100000 --point-limit 12000 --lr 1e-4 --decay-epochs 4 \
+        --out "$RUNS/$run" --steps 100000 --point-limit 8000 --lr 1e-4 --decay-epochs 4 \
         --rotation gravity --max-tilt-deg 5 \
         --checkpoint-minutes 10 --val-every 500 --val-limit 24 --quiet "$@"
     ;;

@@ -37,6 +37,14 @@ fn gt() -> [[f64; 4]; 4] {
 }
 
 fn bench(c: &mut Criterion) {
+    // One thread, as each of the two runs that share this 2-core machine gets (rayon's global
+    // pool serves burn's kernels and the fused optimal transport alike).
+    if let Err(e) = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build_global()
+    {
+        eprintln!("train_step: rayon's pool was already built ({e}); timings use its threads");
+    }
     let (r, s) = bench_pair();
     let pair = Pair {
         id: "bench".into(),

@@ -206,7 +206,8 @@ pub struct SpealModelInfo {
     pub hidden_dim: u32,
     /// Tensors in the blob.
     pub tensor_count: u32,
-    /// Scalars over all tensors.
+    /// Trained scalars, as PyTorch counts parameters (the buffers, KPConv kernel points and
+    /// `div_term`, apart).
     pub parameter_count: u64,
 }
 
@@ -429,6 +430,12 @@ unsafe fn copy_out<T: Copy>(src: &[T], dst: *mut T, max: u32) -> Result<(), Erro
 /// reference frame and the counts, and every non-null array of `outputs` (may be null) its
 /// items. A non-null output array shorter than its count fails with
 /// `SPEAL_ERR_CAPACITY_EXCEEDED`, and nothing is written to `result`.
+///
+/// Coordinates are `float`: georeferenced clouds (UTM, ECEF: x ≈ 4·10⁵, y ≈ 4.3·10⁶ m, where a
+/// `float` steps by 0.5 m) must first be moved to a local origin `o` in `double` (e.g. the
+/// reference's centroid, or the LAS header offset): pass `p − o` for both clouds, then the
+/// transform in the input frame is `R` with translation `t + o − R·o` (computed in `double`),
+/// as `speal register` does beyond 16 384 m.
 ///
 /// # Safety
 /// `model` must come from `speal_model_open`; `cap` readable; `workspace` writable for

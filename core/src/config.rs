@@ -412,22 +412,24 @@ impl ModelConfig {
         c
     }
 
-    /// Compact SPEAL layout for LiDAR scans at 0.3 m voxels, sized to train on a CPU: the KITTI
-    /// pyramid with a sixth stage, so that the superpoints lie on a 9.6 m grid (about 150 per
-    /// scan instead of 500: the transformer's pair terms cost a tenth), σ_d = σ^s_d = τ = 9.6 m
-    /// (the superpoint spacing, as KITTI's 4.8 m); backbone init 16 (GroupNorm 8), fine 128,
-    /// coarse 1024; transformer 1024 → 64 (4 heads) → 128, `[self, cross] × 3`; N_s 16 (MLP
-    /// 128, 64; N_cs 16, N_k 8: a stereo frustum of 3–20 m holds only 25–35 superpoints, and
-    /// SEM needs at least N_s); patches of 64 points on the 0.6 m fine level. Neighbour limits
-    /// are placeholders until calibrated on training data (facts §1.7).
+    /// Compact SPEAL layout for LiDAR scans at 0.3 m voxels, sized so that a training step at
+    /// 8 000 points per cloud takes under 2 s on one CPU core: the KITTI pyramid with a sixth
+    /// stage, so that the superpoints lie on a 9.6 m grid (about 150 per scan instead of 500:
+    /// the transformer's pair terms cost a tenth), σ_d = σ^s_d = τ = 9.6 m (the superpoint
+    /// spacing, as KITTI's 4.8 m); backbone init 8 (GroupNorm 4), fine 64, coarse 512;
+    /// transformer 512 → 64 (4 heads) → 128, `[self, cross] × 3`; N_s 16 (MLP 128, 64; N_cs 16,
+    /// N_k 8: a stereo frustum of 3–20 m holds only 25–35 superpoints, and SEM needs at least
+    /// N_s); patches of 32 points on the 0.6 m fine level (the optimal transport of a training
+    /// step costs a quarter of 64-point patches). Neighbour limits are placeholders until
+    /// calibrated on training data (facts §1.7).
     pub const fn speal_lidar() -> ModelConfig {
         let mut c = Self::speal_kitti();
         c.backbone.num_stages = 6;
-        c.backbone.init_dim = 16;
-        c.backbone.group_norm = 8;
-        c.backbone.output_dim = 128;
+        c.backbone.init_dim = 8;
+        c.backbone.group_norm = 4;
+        c.backbone.output_dim = 64;
         c.backbone.neighbor_limits = limits([55, 52, 47, 43, 52, 52]);
-        c.transformer.input_dim = 16 << 6;
+        c.transformer.input_dim = 8 << 6;
         c.transformer.hidden_dim = 64;
         c.transformer.output_dim = 128;
         c.transformer.sigma_d = 9.6;
@@ -437,7 +439,7 @@ impl ModelConfig {
         c.skeleton.mlp_hidden = [128, 64];
         c.skeleton.num_correspondences = 16;
         c.skeleton.num_kept = 8;
-        c.matching.num_points_in_patch = 64;
+        c.matching.num_points_in_patch = 32;
         c
     }
 

@@ -47,8 +47,10 @@ pub struct ExportSummary {
     pub dtype: DType,
     /// Tensors in the blob.
     pub tensor_count: u32,
-    /// Scalars over all tensors (parameters and buffers).
+    /// Trained scalars, as PyTorch counts parameters.
     pub parameter_count: u64,
+    /// Scalars in buffers (KPConv kernel points, `div_term`).
+    pub buffer_count: u64,
     /// Blob size in bytes.
     pub blob_bytes: usize,
 }
@@ -62,7 +64,11 @@ impl ExportSummary {
         let _ = writeln!(s, "config: {}", import::infer::summary(&self.config));
         let _ = writeln!(s, "dtype: {}", self.dtype.name());
         let _ = writeln!(s, "tensors: {}", self.tensor_count);
-        let _ = writeln!(s, "parameters: {}", self.parameter_count);
+        let _ = writeln!(
+            s,
+            "parameters: {} (and {} buffer values)",
+            self.parameter_count, self.buffer_count
+        );
         let _ = writeln!(s, "bytes: {}", self.blob_bytes);
         s
     }
@@ -200,6 +206,7 @@ pub fn write_blob(
         dtype,
         tensor_count: model.tensor_count(),
         parameter_count: model.parameter_count(),
+        buffer_count: model.buffer_count(),
         blob_bytes: written.as_slice().len(),
     })
 }

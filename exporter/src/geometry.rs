@@ -43,6 +43,49 @@ pub fn inverse(t: &Matrix4) -> Matrix4 {
     m
 }
 
+/// Distance from the origin (metres) beyond which `f32` coordinates lose millimetres (their
+/// step is 2⁻¹⁰ m from 2¹⁴ m on; at UTM northings of 4·10⁶ m it is 0.5 m).
+pub const LOCAL_ORIGIN_BEYOND_M: f64 = 16_384.0;
+
+/// The local origin a pair is registered about: `None` when every coordinate of both clouds
+/// lies within ±[`LOCAL_ORIGIN_BEYOND_M`] (the clouds are used as they are), else the
+/// reference's centroid rounded to whole metres (georeferenced clouds: UTM, ECEF).
+pub fn local_origin(reference: &[[f64; 3]], src: &[[f64; 3]]) -> Option<[f64; 3]> {
+    let far = reference
+        .iter()
+        .chain(src)
+        .flatten()
+        .any(|c| c.abs() > LOCAL_ORIGIN_BEYOND_M);
+    if !far || reference.is_empty() {
+        return None;
+    }
+    let n = reference.len() as f64;
+    let mut sum = [0.0f64; 3];
+    for p in reference {
+        for (s, c) in sum.iter_mut().zip(p) {
+            *s += c;
+        }
+    }
+    Some(sum.map(|s| (s / n).round()))
+}
+
+/// `t` estimated between clouds moved by `−origin`, in the clouds' own frame: the rotation is
+/// the same and the translation is `t + o − R o` (`p_ref − o = R (p_src − o) + t`).
+pub fn from_local(t: &Matrix4, origin: [f64; 3]) -> Matrix4 {
+    let mut m = *t;
+    for (i, row) in m.iter_mut().enumerate().take(3) {
+        let ro: f64 = (0..3).map(|k| t[i][k] * origin[k]).sum();
+        row[3] = t[i][3] + origin[i] - ro;
+    }
+    m
+}
+
+/// The inverse of [`from_local`]: a transform of the clouds' frame about the local origin
+/// `origin` (translation `t − o + R o`).
+pub fn to_local(t: &Matrix4, origin: [f64; 3]) -> Matrix4 {
+    from_local(t, origin.map(|c| -c))
+}
+
 /// `R p + t`.
 pub fn apply(t: &Matrix4, p: [f64; 3]) -> [f64; 3] {
     core::array::from_fn(|i| t[i][0] * p[0] + t[i][1] * p[1] + t[i][2] * p[2] + t[i][3])
@@ -182,6 +225,47 @@ fn read_npy_4x4(bytes: &[u8]) -> Result<Vec<f64>, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A transform found about a local origin maps the original points: for p in the source,
+    /// `from_local(t, o)` applied to p equals `t` applied to `p − o`, plus `o`.
+    #[test]
+    fn local_frames_compose_back() {
+        let t = axis_angle([0.2, -0.4, 1.0], 0.7, [3.0, -2.0, 0.5]);
+        let o = [412_345.0, 4_301_234.0, 57.0];
+        let global = from_local(&t, o);
+        for p in [
+            [o[0] + 1.5, o[1] - 2.0, o[2] + 0.25],
+            [o[0] - 30.0, o[1] + 12.0, o[2]],
+        ] {
+            let local = apply(&t, [p[0] - o[0], p[1] - o[1], p[2] - o[2]]);
+            let want = [local[0] + o[0], local[1] + o[1], local[2] + o[2]];
+            let got = apply(&global, p);
+            for i in 0..3 {
+                assert!((got[i] - want[i]).abs() < 1e-8, "{got:?} vs {want:?}");
+            }
+        }
+        assert_eq!(from_local(&t, [0.0; 3]), t);
+        let back = to_local(&global, o);
+        for (a, b) in back.iter().flatten().zip(t.iter().flatten()) {
+            assert!((a - b).abs() < 1e-8, "{back:?} vs {t:?}");
+        }
+    }
+
+    #[test]
+    fn local_origin_only_for_far_coordinates() {
+        let near = [[1.0, 2.0, 3.0], [-100.0, 5_000.0, 20.0]];
+        assert_eq!(local_origin(&near, &near), None);
+        let far = [
+            [400_000.2, 4_300_000.6, 50.0],
+            [400_010.2, 4_300_010.6, 52.0],
+        ];
+        assert_eq!(
+            local_origin(&far, &near),
+            Some([400_005.0, 4_300_006.0, 51.0])
+        );
+        // A far source alone moves the pair to the reference's centroid too.
+        assert_eq!(local_origin(&near, &far), Some([-50.0, 2_501.0, 12.0]));
+    }
 
     #[test]
     fn errors_of_known_offsets() {

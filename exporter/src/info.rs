@@ -36,8 +36,10 @@ pub struct ModelInfo {
     pub config: ModelConfig,
     /// Tensors in the blob.
     pub tensor_count: u32,
-    /// Scalars over all tensors.
+    /// Trained scalars, counted as PyTorch counts parameters (buffers apart).
     pub parameter_count: u64,
+    /// Scalars in buffers (KPConv kernel points, `div_term`).
+    pub buffer_count: u64,
     /// Blob size in bytes.
     pub blob_bytes: usize,
     /// Capacity the workspace is sized for.
@@ -64,6 +66,7 @@ pub fn inspect(path: &Path, capacity: Capacity) -> Result<ModelInfo, InfoError> 
         config,
         tensor_count: model.tensor_count(),
         parameter_count: model.parameter_count(),
+        buffer_count: model.buffer_count(),
         blob_bytes: bytes.as_slice().len(),
         capacity,
         workspace_bytes: workspace::workspace_bytes(&config, &capacity),
@@ -106,7 +109,11 @@ impl ModelInfo {
             c.skeleton.num_skeleton, c.matching.num_points_in_patch, c.matching.num_correspondences
         );
         let _ = writeln!(s, "tensors: {}", self.tensor_count);
-        let _ = writeln!(s, "parameters: {}", self.parameter_count);
+        let _ = writeln!(
+            s,
+            "parameters: {} (and {} buffer values: kernel points, div_term)",
+            self.parameter_count, self.buffer_count
+        );
         let _ = writeln!(s, "blob bytes: {}", self.blob_bytes);
         let _ = writeln!(
             s,

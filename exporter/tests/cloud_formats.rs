@@ -1098,3 +1098,17 @@ fn npy_deeply_nested_header_is_an_error() {
     assert!(msg.contains("nests brackets"), "{msg}");
     assert!(start.elapsed().as_secs() < 5);
 }
+
+/// A LAZ file with variable-size chunks whose chunk table holds fewer points than its header
+/// declares is refused before the `laz` crate's sequential decompressor indexes past the
+/// table (found by the `cloud_read` fuzz target; the input is its regression file, whose
+/// first byte picked the reader).
+#[test]
+fn laz_chunk_table_shorter_than_the_header_is_an_error() {
+    let input = include_bytes!("../../fuzz/regressions/cloud_read/laz_chunk_table_short");
+    let dir = tmp();
+    let path = dir.path().join("short.laz");
+    fs::write(&path, &input[1..]).unwrap();
+    let msg = read_err(&path);
+    assert!(msg.contains("chunk table"), "{msg}");
+}

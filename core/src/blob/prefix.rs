@@ -29,12 +29,14 @@ pub const fn align_up(x: u64, align: u64) -> Option<u64> {
 }
 
 /// CRC-32 (ISO-HDLC, as zlib) over `blob`, the whole blob up to its announced length, with the
-/// CRC field itself read as zero.
+/// CRC field itself read as zero. Bytes a short slice lacks are left out, so any slice has a
+/// CRC (the reader refuses a blob shorter than its prefix before it asks).
 pub fn blob_crc(blob: &[u8]) -> u32 {
+    let n = blob.len();
     let mut d = CRC32.digest();
-    d.update(&blob[..CRC_FIELD.start]);
-    d.update(&[0; 4]);
-    d.update(&blob[CRC_FIELD.end..]);
+    d.update(&blob[..n.min(CRC_FIELD.start)]);
+    d.update(&[0; 4][..n.clamp(CRC_FIELD.start, CRC_FIELD.end) - CRC_FIELD.start]);
+    d.update(blob.get(CRC_FIELD.end..).unwrap_or(&[]));
     d.finalize()
 }
 
@@ -123,5 +125,23 @@ impl Prefix {
         out[24..28].copy_from_slice(&self.crc.to_le_bytes());
         out[28..32].copy_from_slice(&self.reserved.to_le_bytes());
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Slices shorter than the CRC field hash the bytes they have (with the field's bytes
+    /// read as zero); none panics.
+    #[test]
+    fn crc_of_short_slices() {
+        let bytes: [u8; 40] = core::array::from_fn(|i| i as u8 + 1);
+        for n in 0..=bytes.len() {
+            let mut zeroed = bytes;
+            zeroed[24..28].fill(0);
+            let expected = CRC32.checksum(&zeroed[..n]);
+            assert_eq!(blob_crc(&bytes[..n]), expected, "{n} bytes");
+        }
     }
 }

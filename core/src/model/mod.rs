@@ -82,6 +82,14 @@ pub struct Model<'a> {
     weights: Weights<'a>,
     tensor_count: u32,
     parameter_count: u64,
+    buffer_count: u64,
+}
+
+/// Whether the tensor `name` is a buffer rather than a trained parameter: the KPConv kernel
+/// points (facts §2) and the sinusoidal embedding's `div_term` (facts §4.2), which the official
+/// models hold as constants and PyTorch leaves out of `model.parameters()`.
+pub fn is_buffer(name: &str) -> bool {
+    name.ends_with("kernel_points") || name.ends_with("div_term")
 }
 
 impl<'a> Model<'a> {
@@ -110,15 +118,21 @@ impl<'a> Model<'a> {
                 .unwrap_or(0) as u32;
             return Err(Error::UnexpectedTensor { entry });
         }
-        let parameter_count = blob
-            .entries()
-            .map(|e| e.shape.numel().unwrap_or(0) as u64)
-            .sum();
+        let (mut parameter_count, mut buffer_count) = (0u64, 0u64);
+        for e in blob.entries() {
+            let n = e.shape.numel().unwrap_or(0) as u64;
+            if is_buffer(e.name) {
+                buffer_count += n;
+            } else {
+                parameter_count += n;
+            }
+        }
         Ok(Model {
             config,
             weights,
             tensor_count: blob.tensor_count(),
             parameter_count,
+            buffer_count,
         })
     }
 
@@ -137,8 +151,15 @@ impl<'a> Model<'a> {
         self.tensor_count
     }
 
-    /// Number of scalars over all tensors (parameters and buffers).
+    /// Number of trained scalars, as PyTorch counts a model's parameters: every tensor but
+    /// the buffers ([`is_buffer`]).
     pub fn parameter_count(&self) -> u64 {
         self.parameter_count
+    }
+
+    /// Number of scalars in buffers: fixed tensors the checkpoint carries but training does
+    /// not change ([`is_buffer`]).
+    pub fn buffer_count(&self) -> u64 {
+        self.buffer_count
     }
 }

@@ -268,7 +268,8 @@ fn transpose(input: &[f32], out: &mut [f32], n: usize) {
 /// Taylor polynomial (truncation below 6e−9 relative), scaled by 2^k through the exponent bits.
 /// Within 2 ulp of the exact value for x ≥ −87; 0 below (where e^x is not a normal f32), and
 /// for NaN.
-fn exp_nonpositive(x: f32) -> f32 {
+#[inline]
+pub fn exp_nonpositive(x: f32) -> f32 {
     const LOG2E: f32 = core::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4; // 0x3F318000: 9 significant bits, k·LN2_HI is exact
     const LN2_LO: f32 = -2.121_944_4e-4; // ln 2 − LN2_HI

@@ -109,6 +109,9 @@ struct InfoArgs {
     /// Also write a C header with `#define`s for firmware.
     #[arg(long, value_name = "FILE")]
     c_header: Option<PathBuf>,
+    /// Print only the blob's configuration, as the JSON that `speal export --config` reads.
+    #[arg(long)]
+    config_json: bool,
 }
 
 #[derive(Args)]
@@ -174,7 +177,7 @@ struct EvalArgs {
 
 #[derive(Args)]
 #[command(group(ArgGroup::new("base").required(true).args(["preset", "config"])))]
-#[command(group(ArgGroup::new("weights").required(true).args(["from", "init"])))]
+#[command(group(ArgGroup::new("weights").args(["from", "init"])))]
 struct ExportArgs {
     /// Checkpoint: PyTorch (.pth, .pth.tar; a state dict or {'model': state_dict, ...}) or
     /// safetensors.
@@ -196,12 +199,20 @@ struct ExportArgs {
     /// were never published).
     #[arg(long, value_name = "A,B,...", value_delimiter = ',', num_args = 1..)]
     neighbor_limits: Option<Vec<u16>>,
+    /// Override one field of the configuration, by its dotted JSON name (repeatable), e.g.
+    /// `--set backbone.group_norm=16` or `--set backbone.neighbor_limits=[40,38,36,36,38]`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Print the configuration (preset or file, after --set and --neighbor-limits) as the JSON
+    /// that --config reads, and exit; no checkpoint or output is needed.
+    #[arg(long)]
+    print_config: bool,
     /// Stored element type.
     #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
     dtype: DtypeArg,
     /// Output blob.
     #[arg(short = 'o', long = "output", value_name = "MODEL.speal")]
-    output: PathBuf,
+    output: Option<PathBuf>,
 }
 
 fn preset_names() -> PossibleValuesParser {
@@ -359,6 +370,42 @@ fn run_export(a: ExportArgs) -> ExitCode {
         // clap requires exactly one of --preset (a known name) and --config.
         (None, None) => return ExitCode::from(EXIT_USAGE),
     };
+    let base = match base.with_overrides(&a.set) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("speal export: {e}");
+            return ExitCode::from(EXIT_FAILURE);
+        }
+    };
+    if a.print_config {
+        let mut config = base.config();
+        if let Some(limits) = &a.neighbor_limits {
+            let stages = config.num_stages();
+            if limits.len() != stages {
+                eprintln!(
+                    "speal export: --neighbor-limits has {} values for {stages} stages",
+                    limits.len()
+                );
+                return ExitCode::from(EXIT_USAGE);
+            }
+            config.backbone.neighbor_limits = [0; speal_core::config::MAX_STAGES];
+            config.backbone.neighbor_limits[..stages].copy_from_slice(limits);
+        }
+        return match serde_json::to_string_pretty(&config) {
+            Ok(json) => {
+                println!("{json}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("speal export: the configuration as JSON: {e}");
+                ExitCode::from(EXIT_FAILURE)
+            }
+        };
+    }
+    let Some(output) = a.output else {
+        eprintln!("speal export: give the output blob with -o MODEL.speal (or --print-config)");
+        return ExitCode::from(EXIT_USAGE);
+    };
     let dtype = match a.dtype {
         DtypeArg::F32 => DType::F32,
         DtypeArg::F16 => DType::F16,
@@ -369,12 +416,14 @@ fn run_export(a: ExportArgs) -> ExitCode {
             base,
             neighbor_limits: a.neighbor_limits,
             dtype,
-            output: a.output,
+            output,
         })
         .map_err(|e| e.to_string()),
-        (None, Some(seed)) => export_initial(seed, &base, a.neighbor_limits, dtype, &a.output),
-        // clap requires exactly one of --from and --init.
-        (None, None) => return ExitCode::from(EXIT_USAGE),
+        (None, Some(seed)) => export_initial(seed, &base, a.neighbor_limits, dtype, &output),
+        (None, None) => {
+            eprintln!("speal export: give the weights with --from CKPT or --init SEED");
+            return ExitCode::from(EXIT_USAGE);
+        }
     };
     match done {
         Ok(summary) => {
@@ -465,6 +514,18 @@ fn run_info(a: InfoArgs) -> ExitCode {
             return ExitCode::from(EXIT_FAILURE);
         }
     };
+    if a.config_json {
+        return match serde_json::to_string_pretty(&info.config) {
+            Ok(json) => {
+                println!("{json}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("speal info: the configuration as JSON: {e}");
+                ExitCode::from(EXIT_FAILURE)
+            }
+        };
+    }
     print!("{}", info.report());
     if let Some(path) = a.c_header {
         if let Err(e) = std::fs::write(&path, info.c_header()) {

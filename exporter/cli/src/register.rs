@@ -13,7 +13,7 @@ use speal_core::error::CloudId;
 use speal_core::input::Point;
 use speal_core::{Capacity, Error, Model, Options, RegisterOutput, workspace_bytes};
 use speal_exporter::blob::AlignedBytes;
-use speal_exporter::cloud::read_cloud;
+use speal_exporter::cloud::{CloudF64, read_cloud_f64};
 use speal_exporter::geometry;
 
 /// A failure: the message on stderr, exit code 1.
@@ -63,14 +63,8 @@ pub struct Request<'a> {
     pub png: Option<&'a Path>,
 }
 
-/// Rotation error (degrees) and translation error (metres) of `t` against `gt`.
-pub fn rre_rte(t: &[[f32; 4]; 4], gt: &[[f64; 4]; 4]) -> (f64, f64) {
-    let t = geometry::from_f32(t);
-    (geometry::rre_deg(&t, gt), geometry::rte_m(&t, gt))
-}
-
-fn load_cloud(path: &Path) -> Res<Vec<Point>> {
-    let cloud = read_cloud(path).map_err(|e| Failure(e.to_string()))?;
+fn load_cloud(path: &Path) -> Res<CloudF64> {
+    let cloud = read_cloud_f64(path).map_err(|e| Failure(e.to_string()))?;
     if cloud.dropped_non_finite > 0 {
         return fail(format!(
             "{}: {} point(s) with a NaN or infinite coordinate",
@@ -81,7 +75,46 @@ fn load_cloud(path: &Path) -> Res<Vec<Point>> {
     if cloud.points.is_empty() {
         return fail(format!("{}: the cloud has no points", path.display()));
     }
-    Ok(cloud.points)
+    Ok(cloud)
+}
+
+/// The cloud's points relative to `origin` in `f32`. Coordinates that stay beyond
+/// [`geometry::LOCAL_ORIGIN_BEYOND_M`] of the common origin cannot be registered in `f32`:
+/// the error names the cloud and its coordinate range.
+fn local_points(cloud: &CloudF64, origin: [f64; 3], path: &Path) -> Res<Vec<Point>> {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in &cloud.points {
+        for i in 0..3 {
+            lo[i] = lo[i].min(p[i] - origin[i]);
+            hi[i] = hi[i].max(p[i] - origin[i]);
+        }
+    }
+    let reach = lo.iter().chain(&hi).fold(0.0f64, |m, v| m.max(v.abs()));
+    if reach > geometry::LOCAL_ORIGIN_BEYOND_M {
+        let frame = if origin == [0.0; 3] {
+            "the origin".to_owned()
+        } else {
+            format!(
+                "the reference's centroid ({:.0}, {:.0}, {:.0})",
+                origin[0], origin[1], origin[2]
+            )
+        };
+        return fail(format!(
+            "{}: coordinates reach {reach:.3e} m from {frame} (x {:.6e} … {:.6e}, y {:.6e} … \
+             {:.6e}, z {:.6e} … {:.6e}); the model registers scans in metres within {} m of \
+             each other: check the units and that both clouds are in one frame",
+            path.display(),
+            lo[0],
+            hi[0],
+            lo[1],
+            hi[1],
+            lo[2],
+            hi[2],
+            geometry::LOCAL_ORIGIN_BEYOND_M
+        ));
+    }
+    Ok(cloud.to_f32(origin).points)
 }
 
 /// Runs the command; the report goes to stdout.
@@ -102,8 +135,15 @@ pub fn run(req: &Request<'_>) -> Res<()> {
         .gt
         .map(|p| geometry::read_transform(p).map_err(Failure))
         .transpose()?;
-    let src = load_cloud(req.src)?;
-    let ref_points = load_cloud(req.reference)?;
+    let src64 = load_cloud(req.src)?;
+    let ref64 = load_cloud(req.reference)?;
+    // Georeferenced clouds are moved to a common local origin in f64 before f32; the
+    // transform is composed back into the input frame.
+    let origin = geometry::local_origin(&ref64.points, &src64.points);
+    let o = origin.unwrap_or([0.0; 3]);
+    let src = local_points(&src64, o, req.src)?;
+    let ref_points = local_points(&ref64, o, req.reference)?;
+    drop((src64, ref64));
     let load_s = t_load.elapsed().as_secs_f64();
 
     let config = model.config();
@@ -129,13 +169,27 @@ pub fn run(req: &Request<'_>) -> Res<()> {
     let dense = out.correspondences.scores.len();
     let coarse = out.coarse.len();
     let coarse_skeleton = coarse - out.coarse.num_superpoint.min(coarse);
-    let errors = gt.map(|g| rre_rte(&out.transform, &g));
+    let local = geometry::from_f32(&out.transform);
+    let transform = geometry::from_local(&local, o);
+    // Errors about the local origin, where the clouds are: in a UTM frame a rotation error of
+    // 0.01° alone would move the frame's origin, 4·10⁶ m away, by 750 m.
+    let errors = gt.map(|g| {
+        let g = geometry::to_local(&g, o);
+        (geometry::rre_deg(&local, &g), geometry::rte_m(&local, &g))
+    });
 
     println!("transform (src → ref):");
-    for row in &out.transform {
+    for row in &transform {
         println!(
             "  {:>12.6} {:>12.6} {:>12.6} {:>12.6}",
             row[0], row[1], row[2], row[3]
+        );
+    }
+    if let Some(o) = origin {
+        println!(
+            "local origin: ({:.0}, {:.0}, {:.0}) m, the reference's centroid, subtracted from \
+             both clouds in f64 before registration; the transform above is in the input frame",
+            o[0], o[1], o[2]
         );
     }
     println!(
@@ -157,7 +211,8 @@ pub fn run(req: &Request<'_>) -> Res<()> {
             "model": req.model.name(),
             "src": req.src.display().to_string(),
             "ref": req.reference.display().to_string(),
-            "transform": out.transform,
+            "transform": transform,
+            "local_origin": origin,
             "inliers": out.inliers,
             "correspondences": {
                 "dense": dense,
@@ -179,6 +234,9 @@ pub fn run(req: &Request<'_>) -> Res<()> {
     }
     if let Some(dir) = req.dump {
         dump(dir, &out)?;
+        if let Some(o) = origin {
+            write_npy(dir, "local_origin", &[3], &o)?;
+        }
     }
     if let Some(path) = req.png {
         picture(path, req, &ref_points, &src, &out)?;

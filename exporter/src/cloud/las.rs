@@ -143,13 +143,36 @@ fn check_laz(
         .find(|v| v.user_id == "laszip encoded" && v.record_id == 22204)
         .and_then(|v| v.data.first_chunk::<2>())
         .map(|b| u16::from_le_bytes(*b));
-    if matches!(compressor, Some(2 | 3))
-        && let Some(chunks) = chunk_count(file, data_start)
-        && chunks > file_len
-    {
+    if !matches!(compressor, Some(2 | 3)) {
+        return Ok(());
+    }
+    let Some(chunks) = chunk_count(file, data_start) else {
+        return Ok(());
+    };
+    if chunks > file_len {
         return Err(format!(
             "LAZ chunk table declares {chunks} chunks in a {file_len}-byte file"
         ));
+    }
+    // Variable-size chunks: the decompressor takes each chunk's point count from the table
+    // and indexes past its end when the header declares more points than the table holds
+    // (found by fuzzing).
+    if vlr.uses_variable_size_chunks() {
+        file.seek(SeekFrom::Start(data_start))
+            .map_err(|e| e.to_string())?;
+        let Ok(table) = laz::laszip::ChunkTable::read_from(&mut *file, &vlr) else {
+            return Ok(());
+        };
+        let covered = table
+            .as_ref()
+            .iter()
+            .fold(0u64, |sum, entry| sum.saturating_add(entry.point_count));
+        let declared = header.number_of_points();
+        if covered < declared {
+            return Err(format!(
+                "the header declares {declared} points but the LAZ chunk table holds {covered}"
+            ));
+        }
     }
     Ok(())
 }

@@ -3,8 +3,11 @@
 //! [`read_cloud`] picks the format from the file extension, [`read_cloud_as`] takes it
 //! explicitly. Every reader returns `f32` XYZ points; points with a non-finite coordinate
 //! (NaN or infinity, including values that overflow `f32`) are dropped and counted in
-//! [`Cloud::dropped_non_finite`]. Every failure is a [`CloudError`] whose message names the
-//! file and the reason; no input makes the readers panic.
+//! [`Cloud::dropped_non_finite`]. [`read_cloud_f64`] keeps the file's `f64` precision
+//! (georeferenced coordinates: UTM or ECEF, where `f32` has a 0.5 m step), so that a caller
+//! can move the cloud to a local origin before it converts ([`CloudF64::to_f32`]). Every
+//! failure is a [`CloudError`] whose message names the file and the reason; no input makes
+//! the readers panic.
 //!
 //! Supported formats:
 //! - PLY (`.ply`): ascii, binary little- and big-endian; `vertex` element with scalar
@@ -86,6 +89,41 @@ pub struct Cloud {
     pub dropped_non_finite: usize,
     /// The format the file was read as.
     pub format: CloudFormat,
+}
+
+/// A loaded point cloud in `f64`, as precise as the file (see [`read_cloud_f64`]).
+#[derive(Debug, Clone)]
+pub struct CloudF64 {
+    /// The finite points, in file order.
+    pub points: Vec<[f64; 3]>,
+    /// How many points were dropped because a coordinate was NaN or infinite.
+    pub dropped_non_finite: usize,
+    /// The format the file was read as.
+    pub format: CloudFormat,
+}
+
+impl CloudF64 {
+    /// The cloud in `f32` relative to `origin`: `p − origin` in `f64`, then rounded. Points
+    /// whose relative coordinates overflow `f32` are dropped and counted with the non-finite
+    /// ones.
+    #[allow(clippy::cast_possible_truncation)]
+    pub fn to_f32(&self, origin: [f64; 3]) -> Cloud {
+        let mut points = Vec::with_capacity(self.points.len());
+        let mut dropped = self.dropped_non_finite;
+        for p in &self.points {
+            let q = [0, 1, 2].map(|i| (p[i] - origin[i]) as f32);
+            if q.iter().all(|c| c.is_finite()) {
+                points.push(q);
+            } else {
+                dropped += 1;
+            }
+        }
+        Cloud {
+            points,
+            dropped_non_finite: dropped,
+            format: self.format,
+        }
+    }
 }
 
 /// Why a point cloud file could not be read. Every message names the file.
@@ -175,10 +213,21 @@ impl CloudError {
 ///
 /// See [`CloudFormat::from_path`] for the recognised extensions.
 pub fn read_cloud(path: &Path) -> Result<Cloud, CloudError> {
-    let format = CloudFormat::from_path(path).ok_or_else(|| CloudError::UnknownExtension {
-        path: path.to_path_buf(),
-    })?;
+    let format = format_of(path)?;
     read_cloud_as(path, format)
+}
+
+/// [`read_cloud`] in `f64`: the coordinates as the file holds them, for a caller that moves
+/// them to a local origin before converting ([`CloudF64::to_f32`]).
+pub fn read_cloud_f64(path: &Path) -> Result<CloudF64, CloudError> {
+    let format = format_of(path)?;
+    read_cloud_f64_as(path, format)
+}
+
+fn format_of(path: &Path) -> Result<CloudFormat, CloudError> {
+    CloudFormat::from_path(path).ok_or_else(|| CloudError::UnknownExtension {
+        path: path.to_path_buf(),
+    })
 }
 
 /// Reads a point cloud in the given format, whatever the file's extension.
@@ -186,6 +235,11 @@ pub fn read_cloud(path: &Path) -> Result<Cloud, CloudError> {
 /// A well-formed file with no points gives an empty [`Cloud`]; a file of zero bytes is an
 /// error.
 pub fn read_cloud_as(path: &Path, format: CloudFormat) -> Result<Cloud, CloudError> {
+    Ok(read_cloud_f64_as(path, format)?.to_f32([0.0; 3]))
+}
+
+/// [`read_cloud_as`] in `f64` (see [`read_cloud_f64`]).
+pub fn read_cloud_f64_as(path: &Path, format: CloudFormat) -> Result<CloudF64, CloudError> {
     let file = File::open(path).map_err(|e| CloudError::io(path, e))?;
     let len = file.metadata().map_err(|e| CloudError::io(path, e))?.len();
     if len == 0 {
@@ -202,7 +256,7 @@ pub fn read_cloud_as(path: &Path, format: CloudFormat) -> Result<Cloud, CloudErr
         CloudFormat::Npy => npy::read(input)?,
         CloudFormat::Xyz => xyz::read(input)?,
     };
-    Ok(Cloud {
+    Ok(CloudF64 {
         points: sink.points,
         dropped_non_finite: sink.dropped,
         format,
@@ -230,7 +284,7 @@ impl Input<'_> {
 /// Collects points, dropping and counting the non-finite ones.
 #[derive(Debug, Default)]
 pub(crate) struct PointSink {
-    points: Vec<[f32; 3]>,
+    points: Vec<[f64; 3]>,
     dropped: usize,
 }
 
@@ -245,16 +299,15 @@ impl PointSink {
 
     /// Adds a point given in `f32`.
     pub(crate) fn push(&mut self, p: [f32; 3]) {
+        self.push_f64(p.map(f64::from));
+    }
+
+    /// Adds a point given in `f64` (kept in `f64`; [`CloudF64::to_f32`] converts).
+    pub(crate) fn push_f64(&mut self, p: [f64; 3]) {
         if p.iter().all(|c| c.is_finite()) {
             self.points.push(p);
         } else {
             self.dropped += 1;
         }
-    }
-
-    /// Adds a point given in `f64`; values beyond the `f32` range become infinite and drop.
-    #[allow(clippy::cast_possible_truncation)]
-    pub(crate) fn push_f64(&mut self, p: [f64; 3]) {
-        self.push([p[0] as f32, p[1] as f32, p[2] as f32]);
     }
 }

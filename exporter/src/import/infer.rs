@@ -21,9 +21,102 @@ pub enum BaseConfig {
         /// Its configuration.
         config: Box<ModelConfig>,
     },
+    /// Another base with dotted field overrides (`--set key=value`, [`BaseConfig::with_overrides`]).
+    Overridden {
+        /// The base the overrides apply to.
+        base: Box<BaseConfig>,
+        /// The overrides as given.
+        sets: Vec<String>,
+        /// The configuration after them.
+        config: Box<ModelConfig>,
+    },
 }
 
 impl BaseConfig {
+    /// This base with dotted overrides `key=value` applied in order (`speal export --set`):
+    /// `key` names a field of the JSON configuration (`backbone.group_norm`,
+    /// `matching.num_correspondences`, `backbone.neighbor_limits`, …); `value` is JSON (a
+    /// number, `true`, an array), or else a string. An unknown key, or a value of the wrong
+    /// type, is an error that names the override and the fields it could have meant.
+    pub fn with_overrides(self, sets: &[String]) -> Result<BaseConfig, ImportError> {
+        if sets.is_empty() {
+            return Ok(self);
+        }
+        let bad = |set: &str, reason: String| ImportError::Format {
+            path: format!("--set {set}"),
+            reason,
+        };
+        let mut value = serde_json::to_value(self.config())
+            .map_err(|e| bad(&sets[0], format!("the configuration as JSON: {e}")))?;
+        for set in sets {
+            let (key, text) = set.split_once('=').ok_or_else(|| {
+                bad(
+                    set,
+                    "expected KEY=VALUE, e.g. backbone.group_norm=16".into(),
+                )
+            })?;
+            let mut slot = &mut value;
+            let mut path = String::new();
+            for part in key.trim().split('.') {
+                let fields = match slot.as_object() {
+                    Some(map) => map.keys().cloned().collect::<Vec<_>>().join(", "),
+                    None => String::new(),
+                };
+                match slot.get_mut(part) {
+                    Some(next) => slot = next,
+                    None if fields.is_empty() => {
+                        return Err(bad(set, format!("`{path}` is a value, not a section")));
+                    }
+                    None => {
+                        let within = if path.is_empty() {
+                            "the configuration"
+                        } else {
+                            &path
+                        };
+                        return Err(bad(
+                            set,
+                            format!("no field `{part}` in {within} (its fields: {fields})"),
+                        ));
+                    }
+                }
+                if !path.is_empty() {
+                    path.push('.');
+                }
+                path.push_str(part);
+            }
+            let text = text.trim();
+            *slot = serde_json::from_str(text)
+                .unwrap_or_else(|_| serde_json::Value::String(text.to_owned()));
+        }
+        let config: ModelConfig = serde_json::from_value(value).map_err(|e| {
+            bad(
+                &sets.join(" --set "),
+                format!("the overridden configuration does not parse: {e}"),
+            )
+        })?;
+        Ok(BaseConfig::Overridden {
+            base: Box::new(self),
+            sets: sets.to_vec(),
+            config: Box::new(config),
+        })
+    }
+
+    /// The KITTI-layout preset whose unpublished neighbour limits this base still carries
+    /// (none once `--set backbone.neighbor_limits=…` replaced them).
+    fn unpublished_limits(&self) -> Option<Preset> {
+        match self {
+            BaseConfig::Preset(p) if is_kitti_layout(*p) => Some(*p),
+            BaseConfig::Overridden { base, sets, .. }
+                if !sets
+                    .iter()
+                    .any(|s| s.trim_start().starts_with("backbone.neighbor_limits")) =>
+            {
+                base.unpublished_limits()
+            }
+            _ => None,
+        }
+    }
+
     /// Reads a JSON [`ModelConfig`] from `path`.
     pub fn from_json_file(path: &Path) -> Result<BaseConfig, ImportError> {
         let p = path.display().to_string();
@@ -45,7 +138,7 @@ impl BaseConfig {
     pub fn config(&self) -> ModelConfig {
         match self {
             BaseConfig::Preset(p) => p.config(),
-            BaseConfig::File { config, .. } => **config,
+            BaseConfig::File { config, .. } | BaseConfig::Overridden { config, .. } => **config,
         }
     }
 
@@ -54,6 +147,9 @@ impl BaseConfig {
         match self {
             BaseConfig::Preset(p) => format!("preset {}", p.name()),
             BaseConfig::File { path, .. } => format!("config file {path}"),
+            BaseConfig::Overridden { base, sets, .. } => {
+                format!("{} with --set {}", base.describe(), sets.join(" --set "))
+            }
         }
     }
 }
@@ -116,14 +212,15 @@ pub enum ConfigError {
         stages: usize,
     },
     /// The resulting configuration is out of range.
-    #[error("the configuration (checkpoint widths + {base}) is invalid: {error} [{summary}]")]
+    #[error("the configuration (checkpoint widths + {base}) is invalid: {error} {detail}")]
     Invalid {
         /// Preset or file.
         base: String,
         /// The engine's verdict, naming the field.
         error: speal_core::Error,
-        /// The configuration's main values.
-        summary: String,
+        /// The configuration's main values in brackets, then the constraint broken and the
+        /// flag that fixes it.
+        detail: String,
     },
 }
 
@@ -269,9 +366,7 @@ pub fn resolve_config(
             c.backbone.neighbor_limits[..stages].copy_from_slice(given);
         }
         None => {
-            if let BaseConfig::Preset(p) = base
-                && is_kitti_layout(*p)
-            {
+            if let Some(p) = base.unpublished_limits() {
                 return Err(ConfigError::NeighborLimitsUnpublished {
                     preset: p.name(),
                     stages,
@@ -295,7 +390,35 @@ pub fn resolve_config(
     c.validate().map_err(|error| ConfigError::Invalid {
         base: base.describe(),
         error,
-        summary: summary(&c),
+        detail: format!("[{}]; {}", summary(&c), constraint_hint(&c, &error)),
     })?;
     Ok(c)
+}
+
+/// What an invalid configuration breaks, in words, and how to fix it from the command line.
+fn constraint_hint(c: &ModelConfig, error: &speal_core::Error) -> String {
+    let b = &c.backbone;
+    let fix = "fix it with --set KEY=VALUE, or write the whole configuration with `speal export \
+               --preset NAME --print-config > c.json`, edit it and pass --config c.json";
+    match error {
+        speal_core::Error::InvalidConfig {
+            field: "backbone.group_norm",
+        } => {
+            let half = b.init_dim / 2;
+            let fits = (1..=b.group_norm.min(half).max(1))
+                .rev()
+                .find(|&g| half.is_multiple_of(g))
+                .unwrap_or(1);
+            format!(
+                "GroupNorm groups {} must divide {half} = init_dim / 2 (init_dim {} from the \
+                 checkpoint): pass --set backbone.group_norm={fits} (or the value the checkpoint \
+                 was trained with)",
+                b.group_norm, b.init_dim
+            )
+        }
+        speal_core::Error::InvalidConfig { field } => {
+            format!("the field is {field}: {fix}")
+        }
+        _ => fix.to_owned(),
+    }
 }

@@ -5,8 +5,9 @@
 //!
 //! `cargo run --release -p speal-trainer --example step_profile -- [DIR] [POINTS] [STEPS] [OT]
 //! [PRESET,...]` (DIR holds `ref.npy` and `src.npy`; default the bench pair of the shared data,
-//! 8 000 points per cloud, 2 steps per preset, the first a warm-up; OT `f32` (default, the
-//! training form) or `f64`; presets default `speal-lidar,geotransformer-lidar`).
+//! 8 000 points per cloud, 2 steps per preset, the first a warm-up; OT `fused` (default, the
+//! training form: `train::sinkhorn`, labels on the diagonal), or the tensor forms `f32` and
+//! `f64`; presets default `speal-lidar,geotransformer-lidar`).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -23,6 +24,9 @@ use speal_trainer::reference::registration::{
     optimal_transport, optimal_transport_f32, patch_scores,
 };
 use speal_trainer::reference::{Reference, autodiff_device};
+use speal_trainer::train::sinkhorn::{FusedInputs, attach, fused_point_matching};
+
+type Ot = fn(Tensor<3>, Tensor<2, Bool>, Tensor<2, Bool>, f32, usize) -> Tensor<3>;
 
 /// Pairs of patches in the point matching loss: 128 superpoint + 16 skeletal ground truth.
 const PATCH_PAIRS: usize = 144;
@@ -72,10 +76,11 @@ fn main() {
     );
     let keep: usize = args.get(2).map_or(8000, |s| s.parse().expect("POINTS"));
     let steps: usize = args.get(3).map_or(2, |s| s.parse().expect("STEPS"));
-    let ot = match args.get(4).map_or("f32", String::as_str) {
-        "f32" => optimal_transport_f32,
-        "f64" => optimal_transport,
-        other => panic!("OT must be f32 or f64, not {other}"),
+    let ot = match args.get(4).map_or("fused", String::as_str) {
+        "fused" => None,
+        "f32" => Some(optimal_transport_f32 as Ot),
+        "f64" => Some(optimal_transport as Ot),
+        other => panic!("OT must be fused, f32 or f64, not {other}"),
     };
     let read = |name: &str| {
         let path = dir.join(name);
@@ -144,13 +149,43 @@ fn main() {
             let fr = gather(clouds[0].fine.len(), &clouds[0].feats_f);
             let fs = gather(clouds[1].fine.len(), &clouds[1].feats_f);
             let scores = patch_scores(fr, fs);
-            let valid = Tensor::<2, Int>::ones([PATCH_PAIRS, k], &device).equal_elem(1);
-            let valid: Tensor<2, Bool> = valid;
-            let q = ot(scores, valid.clone(), valid, model.alpha, iterations);
+            let mut loss = match ot {
+                Some(ot) => {
+                    let valid = Tensor::<2, Int>::ones([PATCH_PAIRS, k], &device).equal_elem(1);
+                    let valid: Tensor<2, Bool> = valid;
+                    let q = ot(scores, valid.clone(), valid, model.alpha, iterations);
+                    q.cast(DType::F32).mean().mul_scalar(1e-3)
+                }
+                None => {
+                    let host = scores
+                        .clone()
+                        .into_data()
+                        .try_to_vec::<f32>()
+                        .expect("scores");
+                    let n = k + 1;
+                    let labels: Vec<bool> = (0..PATCH_PAIRS * n * n)
+                        .map(|c| (c % (n * n)).is_multiple_of(n + 1) && c % (n * n) != n * n - 1)
+                        .collect();
+                    let valid = vec![true; PATCH_PAIRS * k];
+                    let fused = fused_point_matching(&FusedInputs {
+                        scores: &host,
+                        ref_valid: &valid,
+                        src_valid: &valid,
+                        labels: &labels,
+                        k,
+                        alpha: model.alpha,
+                        iterations,
+                    })
+                    .expect("fused");
+                    let alpha =
+                        Tensor::<1>::from_data(TensorData::new(vec![model.alpha], [1]), &device)
+                            .require_grad();
+                    attach(scores, alpha, &fused)
+                }
+            };
             let t_ot = secs(t);
 
             let t = Instant::now();
-            let mut loss = q.cast(DType::F32).mean().mul_scalar(1e-3);
             for side in [&coarse.ref_, &coarse.src] {
                 loss = loss + side.feats.clone().mean();
                 if let Some(s) = &side.skeleton {

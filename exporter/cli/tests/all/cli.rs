@@ -43,7 +43,25 @@ fn info_reports_config_tensors_and_workspace() {
         .with_level(2, 800);
     let ws = workspace_bytes(&config, &cap);
     assert!(stdout.contains("tensors: 269"), "{stdout}");
-    assert!(stdout.contains("parameters: 448512"), "{stdout}");
+    // 448 512 scalars in all; the kernel points and div_term are buffers, as in PyTorch.
+    let (mut params, mut buffers) = (0usize, 0usize);
+    speal_core::model::schema::for_each_tensor(&config, |key, shape| {
+        let n: usize = shape.dims().iter().map(|&d| d as usize).product();
+        if speal_core::model::is_buffer(&key.to_string()) {
+            buffers += n;
+        } else {
+            params += n;
+        }
+    })
+    .unwrap();
+    assert_eq!(params + buffers, 448_512);
+    assert!(buffers > 0 && buffers < 2_000, "{buffers} buffer values");
+    assert!(
+        stdout.contains(&format!(
+            "parameters: {params} (and {buffers} buffer values: kernel points, div_term)"
+        )),
+        "{stdout}"
+    );
     assert!(
         stdout.contains(&format!("workspace bytes: {ws}")),
         "{stdout}"
@@ -94,4 +112,84 @@ fn info_on_a_corrupted_blob_fails_with_the_reason() {
             .unwrap()
             .contains("none.speal")
     );
+}
+
+/// `speal export --print-config` writes the configuration `--config` reads (after `--set`),
+/// `speal info --config-json` a blob's; an unknown `--set` key names the fields there are.
+#[test]
+fn configurations_print_as_json_and_take_dotted_overrides() {
+    let print = |args: &[&str]| {
+        let out = speal().arg("export").args(args).output().unwrap();
+        (
+            out.status.code(),
+            String::from_utf8(out.stdout).unwrap(),
+            String::from_utf8(out.stderr).unwrap(),
+        )
+    };
+    let (code, json, err) = print(&["--preset", "geotransformer-3dmatch", "--print-config"]);
+    assert_eq!(code, Some(0), "{err}");
+    let parsed: speal_core::ModelConfig = serde_json::from_str(&json).unwrap();
+    assert_eq!(parsed, Preset::GeoTransformer3DMatch.config());
+
+    let (code, json, err) = print(&[
+        "--preset",
+        "geotransformer-3dmatch",
+        "--set",
+        "backbone.group_norm=16",
+        "--set",
+        "matching.num_correspondences=128",
+        "--print-config",
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    let parsed: speal_core::ModelConfig = serde_json::from_str(&json).unwrap();
+    let mut want = Preset::GeoTransformer3DMatch.config();
+    want.backbone.group_norm = 16;
+    want.matching.num_correspondences = 128;
+    assert_eq!(parsed, want);
+
+    // The printed file round-trips through --config.
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("c.json");
+    std::fs::write(&file, &json).unwrap();
+    let (code, again, err) = print(&["--config", file.to_str().unwrap(), "--print-config"]);
+    assert_eq!(code, Some(0), "{err}");
+    assert_eq!(again, json);
+
+    let (code, _, err) = print(&[
+        "--preset",
+        "geotransformer-3dmatch",
+        "--set",
+        "backbone.groups=16",
+        "--print-config",
+    ]);
+    assert_eq!(code, Some(1));
+    assert!(err.contains("--set backbone.groups=16"), "{err}");
+    assert!(err.contains("no field `groups` in backbone"), "{err}");
+    assert!(err.contains("group_norm"), "{err}");
+    let (code, _, err) = print(&[
+        "--preset",
+        "geotransformer-3dmatch",
+        "--set",
+        "backbone.group_norm=many",
+        "--print-config",
+    ]);
+    assert_eq!(code, Some(1));
+    assert!(err.contains("does not parse"), "{err}");
+
+    // Without --print-config the weights and the output are required.
+    let (code, _, err) = print(&["--preset", "geotransformer-3dmatch", "-o", "x.speal"]);
+    assert_eq!(code, Some(2));
+    assert!(err.contains("--from CKPT or --init SEED"), "{err}");
+
+    let blob = dir.path().join("m.speal");
+    let config = Preset::GeoTransformer3DMatchSmall.config();
+    std::fs::write(&blob, random_blob(&config, DType::F32, 3).unwrap()).unwrap();
+    let out = speal()
+        .args(["info", "--config-json"])
+        .arg(&blob)
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let parsed: speal_core::ModelConfig = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(parsed, config);
 }

@@ -368,3 +368,162 @@ fn register_is_deterministic_across_runs_and_processes() {
     assert!(a.0 == b.0, "the JSON differs beyond its timings");
     assert!(!a.1.is_empty() && a.1 == b.1, "the dump files differ");
 }
+
+fn write_npy_f64(path: &Path, points: &[[f64; 3]]) {
+    use npyz::WriterBuilder as _;
+    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut w = npyz::WriteOptions::<f64>::new()
+        .default_dtype()
+        .shape(&[points.len() as u64, 3])
+        .writer(file)
+        .begin_nd()
+        .unwrap();
+    w.extend(points.iter().flatten().copied()).unwrap();
+    w.finish().unwrap();
+}
+
+fn register_json(args: &[&Path], json: &Path) -> (serde_json::Value, Output) {
+    let out = speal()
+        .arg("register")
+        .args(args)
+        .arg("--json")
+        .arg(json)
+        .output()
+        .unwrap();
+    let doc = std::fs::read_to_string(json)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(serde_json::Value::Null);
+    (doc, out)
+}
+
+/// The firmware's pair (3DMatch redkitchen 0 ← 5 at 8 cm, raw little-endian f32) and its
+/// trained `speal-micro` blob, which registers it (RRE 0.85°, RTE 0.04 m).
+fn firmware(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../host-tests/firmware/data")
+        .join(name)
+}
+
+fn firmware_points(name: &str) -> Vec<[f64; 3]> {
+    let bytes = std::fs::read(firmware(name)).unwrap();
+    bytes
+        .chunks_exact(12)
+        .map(|p| [0, 4, 8].map(|o| f64::from(f32::from_le_bytes(p[o..o + 4].try_into().unwrap()))))
+        .collect()
+}
+
+/// Georeferenced coordinates (UTM-like, where f32 has a 0.5 m step): a pair moved by
+/// (4·10⁵, 4.3·10⁶, 50) m and written in f64 registers exactly as well as the same pair near the
+/// origin — like with like: the near copy is moved by the whole metres that the CLI's local
+/// origin (the reference's rounded centroid) leaves, so the engine sees the same f32 points —
+/// with the transform composed back into the input frame; a cloud whose coordinates stay far
+/// from the reference even then (scaled by 10³⁰) is refused with its name and coordinate range.
+#[test]
+fn register_georeferenced_pair_as_well_as_near_the_origin() {
+    use speal_exporter::geometry::{apply, from_local, read_transform, to_local};
+    let dir = tempfile::tempdir().unwrap();
+    let model_path = firmware("micro.speal");
+    let d = [4.0e5, 4.3e6, 50.0];
+    let ref_points = firmware_points("ref.f32");
+    let n = ref_points.len() as f64;
+    let centre: [f64; 3] =
+        std::array::from_fn(|i| (ref_points.iter().map(|p| p[i]).sum::<f64>() / n).round());
+    let write = |name: &str, cloud: &str, shift: [f64; 3]| {
+        let path = dir.path().join(format!("{name}.npy"));
+        let points: Vec<[f64; 3]> = firmware_points(cloud)
+            .iter()
+            .map(|p| [p[0] + shift[0], p[1] + shift[1], p[2] + shift[2]])
+            .collect();
+        write_npy_f64(&path, &points);
+        path
+    };
+    let near_shift = centre.map(|c| -c);
+    let src = write("src", "src.f32", near_shift);
+    let reference = write("ref", "ref.f32", near_shift);
+    let src_utm = write("src_utm", "src.f32", d);
+    let ref_utm = write("ref_utm", "ref.f32", d);
+    let gt = read_transform(&firmware("gt.txt")).unwrap();
+    let write_gt = |name: &str, t: &[[f64; 4]; 4]| {
+        let path = dir.path().join(name);
+        let text: Vec<String> = t.iter().flatten().map(|v| format!("{v:.15e}")).collect();
+        std::fs::write(&path, text.join(" ")).unwrap();
+        path
+    };
+    let gt_near = write_gt("gt_near.txt", &to_local(&gt, centre));
+    let gt_utm = from_local(&gt, d);
+    let gt_far = write_gt("gt_utm.txt", &gt_utm);
+
+    let run = |src: &Path, reference: &Path, gt: &Path, json: &str| {
+        register_json(
+            &[
+                Path::new("--model"),
+                &model_path,
+                src,
+                reference,
+                Path::new("--gt"),
+                gt,
+            ],
+            &dir.path().join(json),
+        )
+    };
+    let (near, out) = run(&src, &reference, &gt_near, "near.json");
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    assert!(near["local_origin"].is_null(), "{near}");
+    let (far, out) = run(&src_utm, &ref_utm, &gt_far, "far.json");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert_eq!(out.status.code(), Some(0), "{stdout}{}", stderr(&out));
+    assert!(stdout.contains("local origin: ("), "{stdout}");
+    let origin: [f64; 3] = serde_json::from_value(far["local_origin"].clone()).unwrap();
+    assert_eq!(origin, std::array::from_fn(|i| d[i] + centre[i]));
+
+    let num = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap();
+    let (rre0, rte0) = (num(&near, "rre_deg"), num(&near, "rte_m"));
+    let (rre1, rte1) = (num(&far, "rre_deg"), num(&far, "rte_m"));
+    println!(
+        "near the origin: RRE {rre0:.4}°, RTE {rte0:.5} m; moved: RRE {rre1:.4}°, RTE {rte1:.5} m"
+    );
+    assert!(
+        rre0 < 2.0 && rte0 < 0.1,
+        "the pair registers near the origin"
+    );
+    // Like with like, to the precision of the f64 files: at 4.3·10⁶ m an f64 holds coordinates
+    // to 2⁻³¹ m, so the moved copy differs from the near one by up to that, and the f32
+    // pipeline's outputs by its rounding (rotation entries by ~3·10⁻⁸, RRE by ~10⁻⁵°). Both
+    // bounds are 100× above that, and 10³ below what f32 without the local origin loses.
+    assert!((rre1 - rre0).abs() < 1e-3, "RRE {rre1} vs {rre0}");
+    assert!((rte1 - rte0).abs() < 1e-4, "RTE {rte1} vs {rte0}");
+    // The same registration, composed back into the input frame: about the local origin it
+    // is the near copy's transform.
+    let t_near: [[f64; 4]; 4] = serde_json::from_value(near["transform"].clone()).unwrap();
+    let t_far: [[f64; 4]; 4] = serde_json::from_value(far["transform"].clone()).unwrap();
+    let back = to_local(&t_far, origin);
+    for (a, b) in back.iter().flatten().zip(t_near.iter().flatten()) {
+        assert!((a - b).abs() < 1e-5, "{back:?} vs {t_near:?}");
+    }
+    // ... which maps a point beside the moved clouds near the ground truth's image of it.
+    let p = [
+        d[0] + centre[0] + 1.0,
+        d[1] + centre[1] + 2.0,
+        d[2] + centre[2],
+    ];
+    let (a, b) = (apply(&t_far, p), apply(&gt_utm, p));
+    let dist = (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt();
+    assert!(dist < 0.2, "{a:?} vs {b:?}");
+
+    // Scaled by 1e30: refused, naming the cloud and its range.
+    let huge: Vec<[f64; 3]> = firmware_points("src.f32")
+        .iter()
+        .map(|p| p.map(|c| c * 1e30))
+        .collect();
+    let huge_path = dir.path().join("src_huge.npy");
+    write_npy_f64(&huge_path, &huge);
+    let (_, out) = register_json(
+        &[Path::new("--model"), &model_path, &huge_path, &reference],
+        &dir.path().join("huge.json"),
+    );
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("src_huge.npy: coordinates reach"), "{err}");
+    assert!(err.contains("check the units"), "{err}");
+}

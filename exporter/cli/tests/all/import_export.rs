@@ -458,13 +458,37 @@ fn widths_come_from_the_checkpoint_and_the_schema_is_the_key_list() {
         );
         assert_eq!(inferred.backbone.group_norm, 32);
         match import::resolve_config(&sd, &BaseConfig::Preset(full), limits.as_deref()) {
-            Err(ConfigError::Invalid { error, .. }) => assert_eq!(
-                error,
-                speal_core::Error::InvalidConfig {
-                    field: "backbone.group_norm"
-                }
-            ),
+            Err(e @ ConfigError::Invalid { error, .. }) => {
+                assert_eq!(
+                    error,
+                    speal_core::Error::InvalidConfig {
+                        field: "backbone.group_norm"
+                    }
+                );
+                // The message names the constraint and the flag that fixes it.
+                let msg = e.to_string();
+                assert!(
+                    msg.contains("GroupNorm groups 32 must divide 8 = init_dim / 2"),
+                    "{msg}"
+                );
+                assert!(msg.contains("--set backbone.group_norm=8"), "{msg}");
+            }
             other => panic!("{case}: {other:?}"),
+        }
+        // ... and with that flag the full preset takes the small checkpoint.
+        let fixed = BaseConfig::Preset(full)
+            .with_overrides(&["backbone.group_norm=8".to_owned()])
+            .unwrap();
+        let c = import::resolve_config(&sd, &fixed, limits.as_deref()).unwrap();
+        assert_eq!(c.backbone.group_norm, 8, "{case}");
+        assert_eq!(c.backbone.init_dim, 16, "{case}");
+        if case == KITTI {
+            // A KITTI preset still needs its limits, overridden or not.
+            let err = import::resolve_config(&sd, &fixed, None).unwrap_err();
+            assert!(
+                matches!(err, ConfigError::NeighborLimitsUnpublished { .. }),
+                "{err:?}"
+            );
         }
     }
 }
@@ -562,8 +586,20 @@ fn export_f32_is_bit_equal_to_the_safetensors_values() {
                 stdout.contains(&format!("tensors: {}", order.len())),
                 "{stdout}"
             );
+            // Parameters as PyTorch counts them; the buffers apart, together all of the
+            // state dict.
+            let buffers: usize = st
+                .tensors
+                .iter()
+                .filter(|(k, _)| speal_core::model::is_buffer(k))
+                .map(|(_, t)| t.numel())
+                .sum();
+            assert!(buffers > 0, "{case}: the checkpoint has kernel points");
             assert!(
-                stdout.contains(&format!("parameters: {}", st.numel())),
+                stdout.contains(&format!(
+                    "parameters: {} (and {buffers} buffer values)",
+                    st.numel() - buffers
+                )),
                 "{stdout}"
             );
             assert!(stdout.contains(&format!("bytes: {bytes}")), "{stdout}");

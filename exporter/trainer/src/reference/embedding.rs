@@ -22,14 +22,86 @@ pub struct EmbeddingProjections {
     pub proj_a: Linear,
 }
 
-/// Sinusoidal encoding PE (facts §4.2, §8 item 21): `x` `[N]` → `[N, d]` with
-/// `PE(x)[2i] = sin(x ω_i)`, `PE(x)[2i+1] = cos(x ω_i)`, ω = `div_term` `[d/2]`.
-pub fn sinusoidal(x: Tensor<1>, div_term: &Tensor<1>) -> Tensor<2> {
-    let [n] = x.dims();
-    let [half] = div_term.dims();
-    let omegas = x.reshape([n, 1]) * div_term.clone().reshape([1, half]);
-    let pairs: Tensor<3> = Tensor::stack(vec![omegas.clone().sin(), omegas.cos()], 2);
-    pairs.reshape([n, 2 * half])
+/// Sinusoidal encoding PE (facts §4.2, §8 item 21) of host values, averaged over consecutive
+/// groups of `group`: `x` `[G·group]` → `[G, d]` with
+/// `out[g][2i] = mean_m sin(x_{g·group+m} ω_i)`, `out[g][2i+1] = mean_m cos(x_{g·group+m} ω_i)`,
+/// ω = `div_term` `[d/2]` (`group` 1: the plain encoding). The encodings are constants of a
+/// training step (no gradient reaches them), so they are computed in one host pass and
+/// uploaded once, instead of as a chain of `[G·group, d]` tensor operations; sine and cosine come
+/// from a vectorisable polynomial ([`sin_cos`], within 2·10⁻⁷).
+pub fn sinusoidal(x: &[f32], group: usize, div_term: &Tensor<1>) -> Result<Tensor<2>> {
+    let device = div_term.device();
+    let omegas = div_term
+        .clone()
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .map_err(|e| ReferenceError::Input(format!("div_term: {e:?}")))?;
+    let group = group.max(1);
+    if !x.len().is_multiple_of(group) {
+        return Err(ReferenceError::Input(format!(
+            "sinusoidal: {} values in groups of {group}",
+            x.len()
+        )));
+    }
+    let (half, rows) = (omegas.len(), x.len() / group);
+    let d = 2 * half;
+    let mut out = vec![0f32; rows * d];
+    let inv = 1.0 / group as f32;
+    let (mut acc_s, mut acc_c) = (vec![0f32; half], vec![0f32; half]);
+    for (values, row) in x.chunks_exact(group).zip(out.chunks_exact_mut(d)) {
+        acc_s.fill(0.0);
+        acc_c.fill(0.0);
+        for &v in values {
+            // Over the frequencies: contiguous, so the loop vectorises.
+            for ((s, c), &w) in acc_s.iter_mut().zip(acc_c.iter_mut()).zip(&omegas) {
+                let (vs, vc) = sin_cos(v * w);
+                *s += vs;
+                *c += vc;
+            }
+        }
+        for ((pair, &s), &c) in row.chunks_exact_mut(2).zip(&acc_s).zip(&acc_c) {
+            if group == 1 {
+                (pair[0], pair[1]) = (s, c);
+            } else {
+                (pair[0], pair[1]) = (s * inv, c * inv);
+            }
+        }
+    }
+    Ok(Tensor::from_data(TensorData::new(out, [rows, d]), &device))
+}
+
+/// `(sin x, cos x)` in f32 without a library call, so that loops over it vectorise: `x = k·π/2 +
+/// r` (Cody–Waite reduction in three parts, |r| ≤ π/4), Taylor polynomials of degree 9 and 8 on
+/// `r` (truncation below 3·10⁻⁸), and the quadrant `k mod 4` read from the rounding's low bits.
+/// Within 2·10⁻⁷ of the correctly rounded values for |x| ≤ 10⁴ (the encodings' arguments are
+/// below 100).
+#[inline(always)]
+fn sin_cos(x: f32) -> (f32, f32) {
+    const FRAC_2_PI: f32 = core::f32::consts::FRAC_2_PI;
+    // π/2 = P1 + P2 + P3, P1 and P2 with few significant bits so that k·P1, k·P2 are exact.
+    const P1: f32 = 1.570_312_5;
+    const P2: f32 = 4.837_513e-4;
+    const P3: f32 = 7.549_79e-8;
+    // 1.5 · 2²³: adding it rounds to the nearest integer k, held in the low mantissa bits.
+    const ROUND: f32 = 12_582_912.0;
+    let shifted = x * FRAC_2_PI + ROUND;
+    let k = shifted - ROUND;
+    let q = shifted.to_bits() & 3;
+    let r = ((x - k * P1) - k * P2) - k * P3;
+    let r2 = r * r;
+    let sin_r = r + r
+        * r2
+        * (-1.0 / 6.0 + r2 * (1.0 / 120.0 + r2 * (-1.0 / 5040.0 + r2 * (1.0 / 362_880.0))));
+    let cos_r = 1.0 + r2 * (-0.5 + r2 * (1.0 / 24.0 + r2 * (-1.0 / 720.0 + r2 * (1.0 / 40_320.0))));
+    let (s, c) = if q & 1 == 0 {
+        (sin_r, cos_r)
+    } else {
+        (cos_r, sin_r)
+    };
+    let s = if q & 2 == 0 { s } else { -s };
+    let c = if (q + 1) & 2 == 0 { c } else { -c };
+    (s, c)
 }
 
 /// How the angle embeddings of one pair are reduced.
@@ -49,29 +121,21 @@ impl EmbeddingProjections {
         (angles, k): (Vec<f32>, usize),
         reduce: Reduce,
         div_term: &Tensor<1>,
-    ) -> Tensor<3> {
-        let device = div_term.device();
+    ) -> Result<Tensor<3>> {
         let pairs = l * l;
-        let upload = |v: Vec<f32>| {
-            let n = v.len();
-            Tensor::<1>::from_data(TensorData::new(v, [n]), &device)
-        };
-        let d_part = self.proj_d.forward(sinusoidal(upload(dist), div_term));
+        let d_part = self.proj_d.forward(sinusoidal(&dist, 1, div_term)?);
         let [_, d] = d_part.dims();
-        let pe = sinusoidal(upload(angles), div_term);
         let a_part = match reduce {
             Reduce::Max => self
                 .proj_a
-                .forward(pe)
+                .forward(sinusoidal(&angles, 1, div_term)?)
                 .reshape([pairs, k, d])
                 .max_dim(1)
                 .reshape([pairs, d]),
             // The mean commutes with the affine map: one projection per pair, not k.
-            Reduce::Mean => self
-                .proj_a
-                .forward(pe.reshape([pairs, k, d]).mean_dim(1).reshape([pairs, d])),
+            Reduce::Mean => self.proj_a.forward(sinusoidal(&angles, k, div_term)?),
         };
-        (d_part + a_part).reshape([l, l, d])
+        Ok((d_part + a_part).reshape([l, l, d]))
     }
 }
 
@@ -98,22 +162,15 @@ impl FactoredEmbedding {
         dist: Vec<f32>,
         (angles, k): (Vec<f32>, usize),
         div_term: &Tensor<1>,
-    ) -> Self {
-        let device = div_term.device();
-        let upload = |v: Vec<f32>| {
-            let n = v.len();
-            Tensor::<1>::from_data(TensorData::new(v, [n]), &device)
-        };
-        let pe_d = sinusoidal(upload(dist), div_term);
+    ) -> Result<Self> {
+        let pe_d = sinusoidal(&dist, 1, div_term)?;
         let [_, d] = pe_d.dims();
-        let pe_a = sinusoidal(upload(angles), div_term)
-            .reshape([l * l, k, d])
-            .mean_dim(1);
-        FactoredEmbedding {
+        let pe_a = sinusoidal(&angles, k, div_term)?;
+        Ok(FactoredEmbedding {
             pe_d: pe_d.reshape([l, l, d]),
             pe_a: pe_a.reshape([l, l, d]),
             proj: proj.clone(),
-        }
+        })
     }
 
     /// The literal embedding `r` `[L, L, d]`.
@@ -227,4 +284,25 @@ pub(crate) fn skeleton_scalars(
 pub(crate) fn points_tensor(points: &[[f32; 3]], device: &Device) -> Tensor<2> {
     let flat: Vec<f32> = points.iter().flatten().copied().collect();
     Tensor::from_data(TensorData::new(flat, [points.len(), 3]), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::sin_cos;
+
+    /// Within 2·10⁻⁷ of f64's sine and cosine over the encodings' range and beyond.
+    #[test]
+    fn sin_cos_is_accurate() {
+        let mut worst = 0f64;
+        for i in -200_000..=200_000 {
+            for x in [i as f32 * 5e-4, i as f32 * 0.05] {
+                let (s, c) = sin_cos(x);
+                let t = f64::from(x);
+                worst = worst
+                    .max((f64::from(s) - t.sin()).abs())
+                    .max((f64::from(c) - t.cos()).abs());
+            }
+        }
+        assert!(worst <= 2e-7, "max |Δ| = {worst:e}");
+    }
 }

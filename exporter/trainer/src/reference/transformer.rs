@@ -417,9 +417,8 @@ impl Transformer {
         } else {
             Reduce::Mean
         };
-        Ok(self
-            .embedding
-            .embed(tokens.len(), dist, (angles, k), reduce, &self.div_term))
+        self.embedding
+            .embed(tokens.len(), dist, (angles, k), reduce, &self.div_term)
     }
 
     /// The skeleton-aware embedding r^s `[L, L, d]` (spec §3.2) of tokens `[P̂; S]` whose first
@@ -455,7 +454,7 @@ impl Transformer {
             dist,
             (angles, self.k_s),
             &self.div_term,
-        )))
+        )?))
     }
 
     /// Runs the blocks on both clouds (facts §4.1, spec §3): `feats` are the `[L, C_c]` token
@@ -711,6 +710,31 @@ mod tests {
         assert!(err <= 1e-5 * scale, "max |Δ| = {err} at scale {scale}");
     }
 
+    /// The host encoding equals the tensor chain it replaced (`x ω`, `sin`, `cos`, `stack`,
+    /// and the mean over groups of k) to within 2·10⁻⁷ (its polynomial `sin_cos`).
+    #[test]
+    fn host_sinusoidal_matches_the_tensor_chain() {
+        let (n, k, d) = (300, 3, 64);
+        let half = d / 2;
+        let div_term = random([half]).abs();
+        let x: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.37).sin() * 30.0).collect();
+        let device = plain_device();
+        let xt = Tensor::<1>::from_floats(&x[..], &device);
+        let omegas = xt.reshape([n * k, 1]) * div_term.clone().reshape([1, half]);
+        let literal: Tensor<2> =
+            Tensor::stack::<3>(vec![omegas.clone().sin(), omegas.cos()], 2).reshape([n * k, d]);
+        let host = super::super::embedding::sinusoidal(&x, 1, &div_term).unwrap();
+        let (err, scale) = max_abs_diff(host, literal.clone());
+        println!("plain: max |Δ| = {err:e}");
+        assert!(scale > 0.5, "degenerate problem");
+        assert!(err <= 2e-6, "plain: max |Δ| = {err}");
+        let mean = literal.reshape([n, k, d]).mean_dim(1).reshape([n, d]);
+        let host = super::super::embedding::sinusoidal(&x, k, &div_term).unwrap();
+        let (err, _) = max_abs_diff(host, mean);
+        println!("mean of {k}: max |Δ| = {err:e}");
+        assert!(err <= 2e-6, "mean: max |Δ| = {err}");
+    }
+
     /// The mean-reduced embedding projects the mean encoding once, as the mean of the k
     /// projections.
     #[test]
@@ -723,17 +747,17 @@ mod tests {
         let div_term = random([d / 2]).abs();
         let dist: Vec<f32> = (0..l * l).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
         let angles: Vec<f32> = (0..l * l * k).map(|i| (i as f32 * 0.11).cos()).collect();
-        let device = plain_device();
-        let up = |v: &[f32]| Tensor::<1>::from_floats(v, &device);
-        let sin = |x: Tensor<1>| super::super::embedding::sinusoidal(x, &div_term);
-        let literal = proj.proj_d.forward(sin(up(&dist)))
+        let sin = |x: &[f32]| super::super::embedding::sinusoidal(x, 1, &div_term).unwrap();
+        let literal = proj.proj_d.forward(sin(&dist))
             + proj
                 .proj_a
-                .forward(sin(up(&angles)))
+                .forward(sin(&angles))
                 .reshape([l * l, k, d])
                 .mean_dim(1)
                 .reshape([l * l, d]);
-        let folded = proj.embed(l, dist, (angles, k), Reduce::Mean, &div_term);
+        let folded = proj
+            .embed(l, dist, (angles, k), Reduce::Mean, &div_term)
+            .unwrap();
         let (err, scale) = max_abs_diff(folded.reshape([l * l, d]), literal);
         assert!(scale > 0.5, "degenerate problem");
         assert!(err <= 1e-5 * scale, "max |Δ| = {err} at scale {scale}");

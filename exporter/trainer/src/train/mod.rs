@@ -11,4 +11,5 @@ pub mod init;
 pub mod loss;
 pub mod params;
 pub mod run;
+pub mod sinkhorn;
 pub mod step;

@@ -149,18 +149,24 @@ mod tests {
             sorted.sort();
             sorted.dedup();
             assert_eq!(sorted.len(), keys.len(), "{}: keys repeat", preset.name());
-            // Every schema tensor is a parameter except the buffers and α.
-            let buffers: Vec<_> = all
+            // Every schema tensor is a parameter except α and the buffers, which are the
+            // tensors the engine counts apart from the parameters (`model::is_buffer`).
+            let untrained: Vec<_> = all
                 .iter()
                 .filter(|k| !keys.contains(k))
                 .map(String::as_str)
                 .collect();
-            assert!(
-                buffers.iter().all(|k| k.ends_with("kernel_points")
-                    || k.ends_with("div_term")
-                    || *k == ALPHA),
-                "{buffers:?}"
-            );
+            let buffers: Vec<_> = all
+                .iter()
+                .map(String::as_str)
+                .filter(|k| speal_core::model::is_buffer(k))
+                .chain([ALPHA])
+                .collect();
+            let mut sorted = untrained.clone();
+            sorted.sort_unstable();
+            let mut want = buffers.clone();
+            want.sort_unstable();
+            assert_eq!(sorted, want, "{untrained:?}");
             assert!(keys.iter().any(|k| k.starts_with("transformer.")));
             assert_eq!(
                 config.has_skeleton(),

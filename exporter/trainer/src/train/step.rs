@@ -8,7 +8,7 @@
 //! `F̂_s = W.detach()ᵀ F̂`), so SEM learns from the skeleton loss alone and no gradient reaches
 //! the backbone through SEM.
 
-use burn::tensor::{Bool, Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use speal_core::ModelConfig;
 use speal_core::input::Point;
 use speal_core::workspace::{Capacity, Carver};
@@ -18,13 +18,12 @@ use speal_exporter::import::StateDict;
 use super::ground_truth::{GroundTruthCloud, ground_truth, sample_pairs};
 use super::loss::{
     CircleParams, LossTerms, PatchBatch, circle_floor, circle_loss, point_matching_floor,
-    point_matching_labels, point_matching_loss, skeleton_loss,
+    point_matching_labels, skeleton_loss,
 };
 use super::params::{ALPHA, gradients};
+use super::sinkhorn::{FusedInputs, attach, fused_point_matching};
 use crate::reference::matching::superpoint_matching;
-use crate::reference::registration::{
-    FineCloud, gather_patches, optimal_transport_with, patch_scores,
-};
+use crate::reference::registration::{FineCloud, gather_patches, patch_scores};
 use crate::reference::{Reference, training_device};
 
 /// Loss values of a step, and the coarse precision of its predicted superpoint matches.
@@ -158,17 +157,6 @@ pub fn losses(
         });
         let (fr, vr) = gather_patches(&fine[0], &slots[0], k).map_err(err)?;
         let (fs, vs) = gather_patches(&fine[1], &slots[1], k).map_err(err)?;
-        let p = slots[0].len() / k;
-        let mask =
-            |v: Vec<bool>, d: &Device| Tensor::<2, Bool>::from_data(TensorData::new(v, [p, k]), d);
-        let q = optimal_transport_with(
-            patch_scores(fr, fs),
-            mask(vr, &reference.device),
-            mask(vs, &reference.device),
-            alpha,
-            config.matching.num_sinkhorn_iterations as usize,
-            burn::tensor::DType::F32,
-        );
         let batch = PatchBatch {
             ref_fine: &clouds[0].fine,
             src_fine: &clouds[1].fine,
@@ -183,7 +171,32 @@ pub fn losses(
         )
         .map_err(err)?;
         let floor = point_matching_floor(&labels, k);
-        (point_matching_loss(q, &labels).map_err(err)?, floor)
+        // The optimal transport and the loss, fused on the host with their own backward
+        // (`sinkhorn`; the same values and gradients as the tensor form).
+        let scores = patch_scores(fr, fs);
+        let host_scores = scores
+            .clone()
+            .into_data()
+            .convert::<f32>()
+            .try_to_vec::<f32>()
+            .map_err(|e| err(format!("{e:?}")))?;
+        let alpha_value = alpha
+            .clone()
+            .into_data()
+            .convert::<f32>()
+            .try_to_vec::<f32>()
+            .map_err(|e| err(format!("{e:?}")))?;
+        let fused = fused_point_matching(&FusedInputs {
+            scores: &host_scores,
+            ref_valid: &vr,
+            src_valid: &vs,
+            labels: &labels,
+            k,
+            alpha: alpha_value.first().copied().unwrap_or_default(),
+            iterations: config.matching.num_sinkhorn_iterations as usize,
+        })
+        .map_err(err)?;
+        (attach(scores, alpha, &fused), floor)
     };
     let mut skel_losses = Vec::new();
     for (c, side) in sides.iter().enumerate() {

@@ -1,4 +1,5 @@
 //! The trainer's integration tests in one binary.
 
 mod reference_autodiff;
+mod sinkhorn;
 mod train_tiny;

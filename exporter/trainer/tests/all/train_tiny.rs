@@ -78,9 +78,10 @@ fn options(steps: u64, lr: f64) -> TrainOptions {
         steps,
         point_limit: 1 << 20,
         augmentation: None,
+        // The official step decay (×0.95), every 40 steps (see the overfit test).
         adam: AdamConfig {
             lr,
-            ..AdamConfig::official(1 << 20)
+            ..AdamConfig::official(40)
         },
         checkpoint_every_s: 1e9,
         validate_every: 1 << 40,
@@ -229,21 +230,26 @@ fn rre_rte(out: &[[f32; 4]; 4], gt: &Matrix4) -> (f64, f64) {
 /// per line (`loss::circle_floor`) — and the point matching loss cannot either where the
 /// positive radius gives a point two partners (`loss::point_matching_floor`, a lower bound:
 /// 0.33 on this pair). The trainer logs both floors per step; the test compares the mean of
-/// `coarse − coarse_floor + fine − fine_floor` over the first and the last ten steps. Measured
-/// (lr 2e-3, this pair of 3 000 points): 2.63 → 0.26 at step 434, 0.175 at step 500 (15×),
-/// 0.14 at step 600, where the blob registered the pair at RRE 0.11°, RTE 0.03 m. About 1 s
-/// per step on one core of this machine.
+/// `coarse − coarse_floor + fine − fine_floor` over the first and the last ten steps.
+///
+/// The schedule matters more than it should: at a constant lr of 2e-3 the circle loss either
+/// settles at its floor or stalls 0.5 above it, and which happened depended on rounding — the
+/// same 500 steps ended 15×, 6×, 5× or 3.5× down for formulations equal to 1e-5 per step. At
+/// lr 1e-3 with the step decay of `options` (×0.95 every 40 steps) both losses fall smoothly
+/// (measured: 2.85 → 0.257 after 500 steps, 11×, the circle part at 0.03 and point matching
+/// still falling), so the test runs 600 steps: 2.85 → 0.224 (12.8×), and the blob registers the
+/// pair at RRE 0.11°, RTE 0.013 m.
 #[test]
 fn tiny_model_overfits_one_pair_and_registers_it() {
     let dir = tempfile::tempdir().unwrap();
     let (data, r, s) = tiny_dataset(dir.path(), 3000);
     let config = Preset::SpealTiny.config();
     let run = dir.path().join("run");
-    let steps = 500;
+    let steps = 600;
     let stop = AtomicBool::new(false);
     let summary = train(
         &config,
-        &options(steps, 2e-3),
+        &options(steps, 1e-3),
         &data,
         None,
         &run,
