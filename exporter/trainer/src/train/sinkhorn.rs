@@ -233,7 +233,6 @@ fn solve(input: &FusedInputs<'_>, p: usize, scale: f32) -> PairOut {
         vs[t * n..(t + 1) * n].copy_from_slice(&v);
     }
     let zero_v = vec![0.0f32; n];
-    let (u_last, v_last) = (&u, &v);
 
     // log Q on the compact cells, scattered to [K+1, K+1]; the seed gradient.
     let mut gz = vec![0.0f32; m * n];
@@ -241,7 +240,7 @@ fn solve(input: &FusedInputs<'_>, p: usize, scale: f32) -> PairOut {
     let mut gv = vec![0.0f32; n];
     for (ci, &i) in pair.rows.iter().enumerate() {
         for (cj, &j) in pair.cols.iter().enumerate() {
-            let q = pair.z[ci * n + cj] + u_last[ci] + v_last[cj] + pair.log_total;
+            let q = pair.z[ci * n + cj] + u[ci] + v[cj] + pair.log_total;
             out.log_q[i * (k + 1) + j] = q;
             if labels[i * (k + 1) + j] {
                 out.labelled_sum += f64::from(q);
