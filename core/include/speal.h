@@ -78,6 +78,9 @@
 // Features or skeleton points came out NaN or infinite (non-finite or overflowing weights).
 #define SPEAL_ERR_NON_FINITE_FEATURE 26
 
+// The workspace for the capacity exceeds the address space (lower the capacity).
+#define SPEAL_ERR_WORKSPACE_TOO_LARGE 27
+
 // Null pointer argument.
 #define SPEAL_ERR_NULL_ARGUMENT 30
 
@@ -210,7 +213,9 @@ int32_t speal_model_open(const uint8_t *blob,
                          size_t storage_len,
                          const struct SpealModel **out);
 
-// Exact workspace bytes for running `model` at capacity `cap`, into `*out_bytes`.
+// Exact workspace bytes for running `model` at capacity `cap`, into `*out_bytes`; a
+// capacity whose workspace exceeds the address space fails with
+// `SPEAL_ERR_WORKSPACE_TOO_LARGE`.
 //
 // # Safety
 // `model` must come from `speal_model_open`; `cap` readable; `out_bytes` writable.

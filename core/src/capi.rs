@@ -69,6 +69,8 @@ pub const SPEAL_ERR_MEMORY_MISALIGNED: i32 = 24;
 pub const SPEAL_ERR_INVALID_CAPACITY: i32 = 25;
 /// Features or skeleton points came out NaN or infinite (non-finite or overflowing weights).
 pub const SPEAL_ERR_NON_FINITE_FEATURE: i32 = 26;
+/// The workspace for the capacity exceeds the address space (lower the capacity).
+pub const SPEAL_ERR_WORKSPACE_TOO_LARGE: i32 = 27;
 /// Null pointer argument.
 pub const SPEAL_ERR_NULL_ARGUMENT: i32 = 30;
 /// Internal consistency check failed (a bug, not an input problem).
@@ -82,7 +84,7 @@ const _: () = {
     let key = TensorKey::new(Scope::Root, "");
     let s = Shape::SCALAR;
     let c = CloudId::Ref;
-    let checks: [(Error, i32); 21] = [
+    let checks: [(Error, i32); 22] = [
         (Error::Internal, SPEAL_ERR_INTERNAL),
         (Error::BadMagic, SPEAL_ERR_BAD_MAGIC),
         (
@@ -157,6 +159,7 @@ const _: () = {
             Error::InvalidCapacity { field: "" },
             SPEAL_ERR_INVALID_CAPACITY,
         ),
+        (Error::WorkspaceTooLarge, SPEAL_ERR_WORKSPACE_TOO_LARGE),
         (Error::NullArgument, SPEAL_ERR_NULL_ARGUMENT),
         (Error::BadMagic, 1),
     ];
@@ -292,7 +295,9 @@ pub unsafe extern "C" fn speal_model_open(
     })())
 }
 
-/// Exact workspace bytes for running `model` at capacity `cap`, into `*out_bytes`.
+/// Exact workspace bytes for running `model` at capacity `cap`, into `*out_bytes`; a
+/// capacity whose workspace exceeds the address space fails with
+/// `SPEAL_ERR_WORKSPACE_TOO_LARGE`.
 ///
 /// # Safety
 /// `model` must come from `speal_model_open`; `cap` readable; `out_bytes` writable.

@@ -194,6 +194,9 @@ pub enum Error {
         /// Dotted field name, e.g. `level_points[2]`.
         field: &'static str,
     },
+    /// The workspace for the capacity does not fit in the target's address space (more than
+    /// `isize::MAX` bytes, e.g. a large capacity on a 32-bit target).
+    WorkspaceTooLarge,
 }
 
 impl Error {
@@ -218,6 +221,7 @@ impl Error {
             Error::MemoryMisaligned { .. } => 24,
             Error::InvalidCapacity { .. } => 25,
             Error::NonFiniteFeature { .. } => 26,
+            Error::WorkspaceTooLarge => 27,
             Error::NullArgument => 30,
             Error::Internal => 99,
         }
@@ -248,6 +252,10 @@ impl Error {
         (
             26,
             c"non-finite features: the model's weights are not finite or overflow",
+        ),
+        (
+            27,
+            c"the workspace for this capacity exceeds the address space: lower the capacity",
         ),
         (30, c"null pointer argument"),
         (99, c"internal consistency check failed"),
@@ -328,6 +336,12 @@ impl fmt::Display for Error {
                 needed,
                 capacity,
             } => write!(f, ": {needed} {what} needed, capacity {capacity}"),
+            Error::WorkspaceTooLarge => write!(
+                f,
+                " (at most {} bytes on this {}-bit target)",
+                isize::MAX,
+                usize::BITS
+            ),
         }
     }
 }

@@ -106,7 +106,8 @@ pub struct RegisterOutput<'w> {
 ///
 /// Errors: every input check of the stages (non-finite coordinates, too few points at a
 /// level, capacities exceeded, correspondences beyond the capacity), a too short or
-/// misaligned arena ([`Error::CapacityExceeded`] with `Bytes`, [`Error::Misaligned`]).
+/// misaligned arena ([`Error::CapacityExceeded`] with `Bytes`, [`Error::Misaligned`]), a
+/// capacity whose workspace exceeds the address space ([`Error::WorkspaceTooLarge`]).
 pub fn register<'w>(
     model: &Model<'_>,
     cap: &Capacity,
@@ -131,7 +132,8 @@ pub fn register_staged<'w>(
 ) -> Result<RegisterOutput<'w>> {
     let config = model.config();
     let weights = model.weights();
-    let needed = crate::workspace_bytes(config, cap);
+    let needed =
+        crate::workspace::checked_workspace_bytes(config, cap).ok_or(Error::WorkspaceTooLarge)?;
     if arena.len() < needed {
         return Err(Error::CapacityExceeded {
             what: crate::error::Resource::Bytes,

@@ -7,6 +7,11 @@
 //! a span of steps and buffers never live together share bytes. The same functions size the
 //! arena and place the engine's buffers, so the two cannot drift apart.
 //!
+//! Every size and offset is computed with [`size`]'s saturating arithmetic: a workspace that
+//! does not fit in the address space (a large capacity on a 32-bit target) comes out as
+//! `usize::MAX`, which no arena has, rather than wrapping to a size an arena passes;
+//! [`checked_workspace_bytes`] and [`Capacity::validate`] refuse it.
+//!
 //! Why a caller arena rather than const-generic buffers: the layout (stage count, widths,
 //! neighbour limits) is read from the blob at run time, so buffer sizes are not known to the
 //! type system of the firmware that links the engine. A const generic [`Arena<N>`] bridges the
@@ -33,6 +38,55 @@ pub const REGION_ALIGN: usize = 64;
 pub const ARENA_ALIGN: usize = 8;
 /// Index type of neighbour tables.
 pub type Index = u32;
+
+/// Size arithmetic of the workspace plan, saturating at `usize::MAX`.
+///
+/// Sizes are only multiplied, added, maximised and rounded up (the few divisions and minima
+/// apply to configuration values and counts, never to a computed size), so once a computation
+/// saturates its result stays `usize::MAX`: no arena is that long (a slice holds at most
+/// `isize::MAX` bytes), so an oversized workspace fails every arena check instead of wrapping
+/// around to a small size.
+pub mod size {
+    use super::REGION_ALIGN;
+
+    /// The product of `factors`, saturating.
+    pub const fn prod(factors: &[usize]) -> usize {
+        let mut p = 1usize;
+        let mut i = 0;
+        while i < factors.len() {
+            p = p.saturating_mul(factors[i]);
+            i += 1;
+        }
+        p
+    }
+
+    /// The sum of `terms`, saturating.
+    pub const fn sum(terms: &[usize]) -> usize {
+        let mut s = 0usize;
+        let mut i = 0;
+        while i < terms.len() {
+            s = s.saturating_add(terms[i]);
+            i += 1;
+        }
+        s
+    }
+
+    /// `bytes` rounded up to [`REGION_ALIGN`], saturating.
+    pub const fn pad(bytes: usize) -> usize {
+        bytes.div_ceil(REGION_ALIGN).saturating_mul(REGION_ALIGN)
+    }
+
+    /// `bytes` if a slice can be that long (at most `isize::MAX`), else `None`.
+    pub const fn fits(bytes: usize) -> Option<usize> {
+        if bytes <= isize::MAX as usize {
+            Some(bytes)
+        } else {
+            None
+        }
+    }
+}
+
+use size::{pad, prod, sum};
 
 /// Stack bytes a firmware should give [`crate::register`] beside the arena: the Cortex-M
 /// firmwares (`host-tests/firmware/`) measure the high-water mark of `speal-micro` on
@@ -163,7 +217,8 @@ impl Capacity {
         n.saturating_mul(per_pair)
     }
 
-    /// Checks the capacity against itself and the model.
+    /// Checks the capacity against itself and the model, and that its workspace fits in the
+    /// address space ([`Error::WorkspaceTooLarge`] otherwise, see [`checked_workspace_bytes`]).
     pub fn validate(&self, config: &ModelConfig) -> Result<()> {
         if self.points == 0 {
             return Err(Error::InvalidCapacity { field: "points" });
@@ -181,6 +236,9 @@ impl Capacity {
                 needed: config.skeleton.num_skeleton as u64,
                 capacity: self.skeleton as u64,
             });
+        }
+        if checked_workspace_bytes(config, self).is_none() {
+            return Err(Error::WorkspaceTooLarge);
         }
         Ok(())
     }
@@ -243,9 +301,9 @@ impl Region {
         self.first <= other.last && other.first <= self.last
     }
 
-    /// Size padded to [`REGION_ALIGN`].
+    /// Size padded to [`REGION_ALIGN`] (saturating, [`size::pad`]).
     pub const fn padded(&self) -> usize {
-        self.bytes.div_ceil(REGION_ALIGN) * REGION_ALIGN
+        pad(self.bytes)
     }
 }
 
@@ -265,38 +323,26 @@ const fn r(name: &'static str, level: usize, bytes: usize) -> Region {
 
 /// Stacked rows (ref + src) at level `s`.
 const fn rows(cap: &Capacity, s: usize) -> usize {
-    2 * cap.level(s) as usize
+    prod(&[2, cap.level(s) as usize])
 }
 
 const F32: usize = 4;
 const IDX: usize = core::mem::size_of::<Index>();
 
-/// Bytes of all regions a stage plan lists, each padded to [`REGION_ALIGN`] (`const`: function
-/// pointers cannot be called there, so each plan expands this).
+/// Bytes of all regions a stage plan lists, each padded to [`REGION_ALIGN`], saturating
+/// (`const`: function pointers cannot be called there, so each plan expands this).
 macro_rules! plan_bytes {
     ($plan:path, $config:expr, $cap:expr) => {{
-        let a = $crate::workspace::REGION_ALIGN;
-        let mut total = 0;
+        let mut total: usize = 0;
         let mut i = 0;
         while let Some(reg) = $plan($config, $cap, i) {
-            total += reg.bytes.div_ceil(a) * a;
+            total = total.saturating_add(reg.padded());
             i += 1;
         }
         total
     }};
 }
 pub(crate) use plan_bytes;
-
-/// Number of regions a stage plan lists (`const`: function pointers cannot be called there).
-macro_rules! region_count {
-    ($plan:path, $config:expr, $cap:expr) => {{
-        let mut n = 0;
-        while $plan($config, $cap, n).is_some() {
-            n += 1;
-        }
-        n
-    }};
-}
 
 /// The `i`-th region of the pyramid alone (what [`crate::pyramid::build`] takes, in its
 /// order), or `None` past the last.
@@ -309,12 +355,12 @@ pub const fn pyramid_region(config: &ModelConfig, cap: &Capacity, i: usize) -> O
     let l = config.num_stages();
     let mut i = i;
     if i == 0 {
-        return Some(r("input.points", 0, rows(cap, 0) * 3 * F32));
+        return Some(r("input.points", 0, prod(&[rows(cap, 0), 3, F32])));
     }
     i -= 1;
     if i < l - 1 {
         let s = i + 1;
-        return Some(r("pyramid.points", s, rows(cap, s) * 3 * F32));
+        return Some(r("pyramid.points", s, prod(&[rows(cap, s), 3, F32])));
     }
     i -= l - 1;
     if i < l {
@@ -322,7 +368,7 @@ pub const fn pyramid_region(config: &ModelConfig, cap: &Capacity, i: usize) -> O
         return Some(r(
             "pyramid.neighbors",
             s,
-            rows(cap, s) * config.neighbor_limit(s) * IDX,
+            prod(&[rows(cap, s), config.neighbor_limit(s), IDX]),
         ));
     }
     i -= l;
@@ -331,7 +377,7 @@ pub const fn pyramid_region(config: &ModelConfig, cap: &Capacity, i: usize) -> O
         return Some(r(
             "pyramid.subsampling",
             s,
-            rows(cap, s + 1) * config.neighbor_limit(s) * IDX,
+            prod(&[rows(cap, s + 1), config.neighbor_limit(s), IDX]),
         ));
     }
     i -= l - 1;
@@ -340,7 +386,7 @@ pub const fn pyramid_region(config: &ModelConfig, cap: &Capacity, i: usize) -> O
         return Some(r(
             "pyramid.upsampling",
             s,
-            rows(cap, s) * config.neighbor_limit(s + 1) * IDX,
+            prod(&[rows(cap, s), config.neighbor_limit(s + 1), IDX]),
         ));
     }
     i -= l - 2;
@@ -349,10 +395,13 @@ pub const fn pyramid_region(config: &ModelConfig, cap: &Capacity, i: usize) -> O
     // one radius query (2 × the largest neighbour limit).
     let n = cap.points as usize;
     let scratch = match i {
-        0 => ("pyramid.scratch.keys", n * 8),
-        1 => ("pyramid.scratch.queries", n * 8),
-        2 => ("pyramid.scratch.points", n * 3 * F32),
-        3 => ("pyramid.scratch.candidates", 2 * max_limit(config) * 8),
+        0 => ("pyramid.scratch.keys", prod(&[n, 8])),
+        1 => ("pyramid.scratch.queries", prod(&[n, 8])),
+        2 => ("pyramid.scratch.points", prod(&[n, 3, F32])),
+        3 => (
+            "pyramid.scratch.candidates",
+            prod(&[2, max_limit(config), 8]),
+        ),
         _ => return None,
     };
     Some(Region::new(scratch.0, None, scratch.1))
@@ -365,7 +414,7 @@ const fn points_bytes(config: &ModelConfig, cap: &Capacity) -> usize {
     let mut i = 0;
     while i < config.num_stages() {
         if let Some(reg) = pyramid_region(config, cap, i) {
-            total += reg.padded();
+            total = sum(&[total, reg.padded()]);
         }
         i += 1;
     }
@@ -402,7 +451,6 @@ pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Re
     }
     let i = i - l;
     let p = plan(config, cap);
-    let heads = region_count!(head_region, config, cap);
     // Plan buffers before the head keep their list index; the head is the last.
     let buffers = p.len() - 1;
     if i < buffers {
@@ -411,14 +459,10 @@ pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Re
             None => None,
         };
     }
-    let i = i - buffers;
-    if i < heads {
-        return match head_region(config, cap, i) {
-            Some(reg) => Some(reg.live(Phase::Head, end, end)),
-            None => None,
-        };
+    match head_region(config, cap, i - buffers) {
+        Some(reg) => Some(reg.live(Phase::Head, end, end)),
+        None => None,
     }
-    None
 }
 
 /// The region of plan buffer `b`.
@@ -433,25 +477,23 @@ const fn plan_region(b: &crate::backbone::layout::Buffer, l: usize) -> Region {
 }
 
 /// Region `i` of the stages after the backbone, in pipeline order: skeleton, transformer,
-/// matching, registration.
+/// matching, registration (each lists a fixed number of regions, its `REGIONS`).
 const fn head_region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
+    use crate::{matching, registration, skeleton, transformer};
     let mut i = i;
-    let n = region_count!(crate::skeleton::plan::region, config, cap);
-    if i < n {
-        return crate::skeleton::plan::region(config, cap, i);
+    if i < skeleton::plan::REGIONS {
+        return skeleton::plan::region(config, cap, i);
     }
-    i -= n;
-    let n = region_count!(crate::transformer::plan::region, config, cap);
-    if i < n {
-        return crate::transformer::plan::region(config, cap, i);
+    i -= skeleton::plan::REGIONS;
+    if i < transformer::plan::REGIONS {
+        return transformer::plan::region(config, cap, i);
     }
-    i -= n;
-    let n = region_count!(crate::matching::plan::region, config, cap);
-    if i < n {
-        return crate::matching::plan::region(config, cap, i);
+    i -= transformer::plan::REGIONS;
+    if i < matching::plan::REGIONS {
+        return matching::plan::region(config, cap, i);
     }
-    i -= n;
-    crate::registration::plan::region(config, cap, i)
+    i -= matching::plan::REGIONS;
+    registration::plan::region(config, cap, i)
 }
 
 /// The largest neighbour limit over the stages.
@@ -468,8 +510,18 @@ const fn max_limit(config: &ModelConfig) -> usize {
 }
 
 /// Exact arena bytes for (`config`, `cap`): the pyramid's points, then the static plan.
+///
+/// `usize::MAX` when the workspace does not fit in the address space (see [`size`]), so every
+/// arena check fails; [`checked_workspace_bytes`] says so as `None`.
 pub const fn workspace_bytes(config: &ModelConfig, cap: &Capacity) -> usize {
-    points_bytes(config, cap) + plan(config, cap).bytes
+    sum(&[points_bytes(config, cap), plan(config, cap).bytes])
+}
+
+/// [`workspace_bytes`], or `None` when the workspace does not fit in the address space
+/// (above `isize::MAX` bytes, the most a slice can hold): what [`Capacity::validate`]
+/// refuses with [`Error::WorkspaceTooLarge`].
+pub const fn checked_workspace_bytes(config: &ModelConfig, cap: &Capacity) -> Option<usize> {
+    size::fits(workspace_bytes(config, cap))
 }
 
 /// Byte offset of region `i` in the arena (its start is [`REGION_ALIGN`]-aligned).
@@ -480,7 +532,7 @@ pub const fn region_offset(config: &ModelConfig, cap: &Capacity, i: usize) -> us
         let mut j = 0;
         while j < i {
             if let Some(reg) = pyramid_region(config, cap, j) {
-                off += reg.padded();
+                off = sum(&[off, reg.padded()]);
             }
             j += 1;
         }
@@ -492,7 +544,7 @@ pub const fn region_offset(config: &ModelConfig, cap: &Capacity, i: usize) -> us
     let i = i - l;
     if i < buffers {
         return match p.get(i) {
-            Some(b) => base + b.offset,
+            Some(b) => sum(&[base, b.offset]),
             None => workspace_bytes(config, cap),
         };
     }
@@ -501,11 +553,11 @@ pub const fn region_offset(config: &ModelConfig, cap: &Capacity, i: usize) -> us
         None => return workspace_bytes(config, cap),
     };
     let k = i - buffers;
-    let mut off = base + head;
+    let mut off = sum(&[base, head]);
     let mut j = 0;
     while j < k {
         match head_region(config, cap, j) {
-            Some(reg) => off += reg.padded(),
+            Some(reg) => off = sum(&[off, reg.padded()]),
             None => return workspace_bytes(config, cap),
         }
         j += 1;
@@ -593,7 +645,7 @@ impl<'w> Workspace<'w> {
     pub fn region_mut(&mut self, i: usize) -> Option<&mut [u8]> {
         let reg = region(&self.config, &self.cap, i)?;
         let off = region_offset(&self.config, &self.cap, i);
-        self.arena.get_mut(off..off + reg.bytes)
+        self.arena.get_mut(off..off.saturating_add(reg.bytes))
     }
 }
 
@@ -638,11 +690,11 @@ impl<'w> Carver<'w> {
     /// The next `count` bytes as they are (not zeroed): for a planned arena whose buffers are
     /// zeroed on first use ([`crate::backbone::layout::Steps`]).
     pub fn take_bytes(&mut self, count: usize) -> Result<&'w mut [u8]> {
-        let padded = count.div_ceil(REGION_ALIGN) * REGION_ALIGN;
+        let padded = pad(count);
         if self.rest.len() < count {
             return Err(Error::CapacityExceeded {
                 what: Resource::Bytes,
-                needed: (self.offset + padded) as u64,
+                needed: self.offset.saturating_add(padded) as u64,
                 capacity: (self.offset + self.rest.len()) as u64,
             });
         }
@@ -652,7 +704,7 @@ impl<'w> Carver<'w> {
             Some(_) => &mut tail[padded - count..],
             None => &mut [],
         };
-        self.offset += padded;
+        self.offset = self.offset.saturating_add(padded);
         Ok(head)
     }
 
@@ -667,10 +719,10 @@ impl<'w> Carver<'w> {
                     needed: u64::MAX,
                     capacity: self.rest.len() as u64,
                 })?;
-        let padded = bytes.div_ceil(REGION_ALIGN) * REGION_ALIGN;
+        let padded = pad(bytes);
         let short = Error::CapacityExceeded {
             what: Resource::Bytes,
-            needed: (self.offset + padded) as u64,
+            needed: self.offset.saturating_add(padded) as u64,
             capacity: (self.offset + self.rest.len()) as u64,
         };
         if self.rest.len() < bytes {
@@ -682,10 +734,164 @@ impl<'w> Carver<'w> {
             Some(_) => &mut tail[padded - bytes..],
             None => &mut [],
         };
-        self.offset += padded;
+        self.offset = self.offset.saturating_add(padded);
         head.fill(0);
         bytemuck::try_cast_slice_mut(head).map_err(|_| Error::MemoryMisaligned {
             required: core::mem::align_of::<T>() as u32,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Preset;
+
+    #[test]
+    fn size_arithmetic_saturates() {
+        assert_eq!(size::prod(&[2, 3, 4]), 24);
+        assert_eq!(size::prod(&[]), 1);
+        assert_eq!(size::prod(&[usize::MAX, 2]), usize::MAX);
+        assert_eq!(size::prod(&[usize::MAX, 0]), 0);
+        assert_eq!(size::sum(&[usize::MAX - 1, 2]), usize::MAX);
+        assert_eq!(size::pad(65), 128);
+        assert_eq!(size::pad(0), 0);
+        // `div_ceil(64) * 64` of these wraps to 0 without saturation.
+        assert_eq!(size::pad(usize::MAX), usize::MAX);
+        assert_eq!(size::pad(usize::MAX - 62), usize::MAX);
+        assert_eq!(size::fits(isize::MAX as usize), Some(isize::MAX as usize));
+        assert_eq!(size::fits(isize::MAX as usize + 1), None);
+    }
+
+    /// The byte counts of every preset at two planning capacities, as before the sizes
+    /// saturated (and the same on 32- and 64-bit targets).
+    #[test]
+    fn realistic_workspace_bytes_are_unchanged() {
+        let flat = Capacity::for_points(20_000);
+        let lidar = Capacity::geometric_ratio(20_000, 5, 2);
+        let pinned: [(Preset, usize, usize); 10] = [
+            (Preset::GeoTransformerKitti, 1_037_701_888, 62_838_016),
+            (Preset::GeoTransformer3DMatch, 554_662_144, 57_523_200),
+            (Preset::SpealKitti, 1_037_701_888, 64_230_656),
+            (Preset::GeoTransformerKittiSmall, 278_153_536, 19_837_952),
+            (Preset::GeoTransformer3DMatchSmall, 133_928_384, 16_822_784),
+            (Preset::SpealKittiSmall, 274_422_400, 19_837_952),
+            (Preset::SpealLidar, 279_693_568, 15_362_880),
+            (Preset::GeoTransformerLidar, 284_510_528, 15_362_880),
+            (Preset::SpealTiny, 147_025_088, 15_075_328),
+            (Preset::SpealMicro, 118_908_096, 12_405_568),
+        ];
+        for (p, at_flat, at_lidar) in pinned {
+            let c = p.config();
+            let got = (
+                checked_workspace_bytes(&c, &flat),
+                checked_workspace_bytes(&c, &lidar),
+            );
+            assert_eq!(got, (Some(at_flat), Some(at_lidar)), "{}", p.name());
+            assert_eq!(flat.validate(&c), Ok(()), "{}", p.name());
+        }
+        // Still a `const fn` within the compiler's evaluation budget (firmware sizes a static
+        // arena with it), for the largest plans too.
+        const LIDAR: Capacity = Capacity::geometric_ratio(20_000, 5, 2);
+        const KITTI: usize = workspace_bytes(&Preset::SpealKitti.config(), &LIDAR);
+        const SMALL: usize = workspace_bytes(&Preset::SpealKittiSmall.config(), &LIDAR);
+        assert_eq!((KITTI, SMALL), (64_230_656, 19_837_952));
+    }
+
+    /// A capacity whose workspace exceeds the address space is refused with a typed error (on
+    /// 32-bit targets the sizes used to wrap around): each target checks its own side.
+    #[test]
+    fn capacity_beyond_the_address_space_is_refused() {
+        let kitti = Preset::GeoTransformerKitti.config();
+        let dm = Preset::GeoTransformer3DMatch.config();
+        let big = Capacity::for_points(100_000);
+        let huge = Capacity {
+            skeleton: u32::MAX,
+            correspondences: u32::MAX,
+            ..Capacity::for_points(u32::MAX)
+        };
+        let dense = Capacity {
+            correspondences: u32::MAX,
+            ..Capacity::for_points(2_000)
+        };
+        let mut empty = Arena::<0>::new();
+        #[cfg(target_pointer_width = "64")]
+        {
+            assert_eq!(checked_workspace_bytes(&kitti, &big), Some(5_179_461_888));
+            assert_eq!(checked_workspace_bytes(&dm, &big), Some(2_749_222_144));
+            for p in Preset::ALL {
+                let c = p.config();
+                for cap in [huge, dense] {
+                    let bytes = checked_workspace_bytes(&c, &cap);
+                    assert!(bytes.is_some_and(|b| b > u32::MAX as usize), "{}", p.name());
+                    assert_eq!(cap.validate(&c), Ok(()), "{}", p.name());
+                }
+            }
+            assert_eq!(big.validate(&kitti), Ok(()));
+            // No arena of that size: the length check refuses it.
+            assert_eq!(
+                Workspace::new(empty.as_mut_slice(), &kitti, &big).err(),
+                Some(Error::CapacityExceeded {
+                    what: Resource::Bytes,
+                    needed: 5_179_461_888,
+                    capacity: 0
+                })
+            );
+        }
+        #[cfg(target_pointer_width = "32")]
+        {
+            let refused = Err(Error::WorkspaceTooLarge);
+            // Above 4 GiB: saturated.
+            assert_eq!(workspace_bytes(&kitti, &big), usize::MAX);
+            assert_eq!(checked_workspace_bytes(&kitti, &big), None);
+            // Below 4 GiB but above `isize::MAX`: exact, and still no slice can hold it.
+            assert_eq!(workspace_bytes(&dm, &big), 2_749_222_144);
+            assert_eq!(checked_workspace_bytes(&dm, &big), None);
+            for p in Preset::ALL {
+                let c = p.config();
+                for cap in [huge, dense] {
+                    assert_eq!(workspace_bytes(&c, &cap), usize::MAX, "{}", p.name());
+                    assert_eq!(checked_workspace_bytes(&c, &cap), None, "{}", p.name());
+                    assert_eq!(cap.validate(&c), refused, "{}", p.name());
+                }
+            }
+            assert_eq!(big.validate(&kitti), refused);
+            assert_eq!(big.validate(&dm), refused);
+            assert_eq!(
+                Workspace::new(empty.as_mut_slice(), &kitti, &big).err(),
+                Some(Error::WorkspaceTooLarge)
+            );
+        }
+    }
+
+    /// A saturated size fails every arena check and every carve, without a panic.
+    #[test]
+    fn saturated_sizes_never_pass_an_arena_check() {
+        let c = Preset::SpealMicro.config();
+        let cap = MICRO_CAPACITY;
+        let p = crate::backbone::layout::Plan::new(&c, &cap, usize::MAX, true);
+        assert_eq!(p.bytes, usize::MAX);
+        let mut arena = Arena::<512>::new();
+        let bytes = arena.as_mut_slice();
+        assert!(crate::backbone::layout::Steps::new(&mut *bytes, p).is_err());
+        let mut carver = Carver::new(bytes).unwrap();
+        assert!(carver.take_bytes(usize::MAX).is_err());
+        assert!(carver.take::<u64>(usize::MAX / 8).is_err());
+        assert!(carver.take::<u64>(usize::MAX).is_err());
+        assert_eq!(carver.offset(), 0);
+    }
+
+    #[test]
+    fn workspace_too_large_says_what_to_do() {
+        extern crate std;
+        use std::string::ToString;
+        let e = Error::WorkspaceTooLarge;
+        assert_eq!(e.code(), 27);
+        let text = e.to_string();
+        assert!(text.contains("lower the capacity"), "{text}");
+        assert!(
+            text.contains(&std::format!("{}-bit", usize::BITS)),
+            "{text}"
+        );
     }
 }

@@ -19,7 +19,8 @@ use crate::backbone::ops::KPCONV_CHUNK;
 use crate::backbone::plan::{WIDEN_COLS, decoder_out, feature_width, max_kpconv_in, max_linear_in};
 use crate::config::{MAX_STAGES, ModelConfig};
 use crate::error::{Error, Resource, Result};
-use crate::workspace::{Capacity, REGION_ALIGN};
+use crate::workspace::Capacity;
+use crate::workspace::size::{pad, prod};
 
 const F32: usize = 4;
 const IDX: usize = 4;
@@ -144,7 +145,7 @@ pub struct Buffer {
     pub first: u16,
     /// Last step it is live.
     pub last: u16,
-    /// Byte offset in the planned arena ([`REGION_ALIGN`]-aligned).
+    /// Byte offset in the planned arena ([`crate::workspace::REGION_ALIGN`]-aligned).
     pub offset: usize,
 }
 
@@ -157,9 +158,9 @@ impl Buffer {
         offset: 0,
     };
 
-    /// Size padded to [`REGION_ALIGN`].
+    /// Size padded to [`crate::workspace::REGION_ALIGN`] (saturating, [`pad`]).
     pub const fn padded(&self) -> usize {
-        self.bytes.div_ceil(REGION_ALIGN) * REGION_ALIGN
+        pad(self.bytes)
     }
 
     /// Whether both are live at some step.
@@ -204,7 +205,7 @@ const fn backbone_end(c: &ModelConfig) -> u16 {
 }
 
 const fn n(cap: &Capacity, s: usize) -> usize {
-    2 * cap.level(s) as usize
+    prod(&[2, cap.level(s) as usize])
 }
 
 const fn max(a: usize, b: usize) -> usize {
@@ -235,7 +236,7 @@ const fn buffers(c: &ModelConfig, cap: &Capacity, head: usize, tables: bool) -> 
     let k = c.backbone.kernel_size as usize;
     let end = backbone_end(c);
     let mut p = Plan::empty();
-    let widest_k = max(k * max_kpconv_in(c), max_linear_in(c));
+    let widest_k = max(prod(&[k, max_kpconv_in(c)]), max_linear_in(c));
     let mut widest_out = 0;
     let mut s = 1;
     while s + 1 < l {
@@ -251,14 +252,14 @@ const fn buffers(c: &ModelConfig, cap: &Capacity, head: usize, tables: bool) -> 
     let np = cap.points as usize;
     let t = if tables { 1 } else { 0 };
     let shared = [
-        n(cap, 0) * F32,
-        2 * c.stage_channels(l - 1) * 8,
-        WIDEN_COLS * widest_k * F32,
-        TILE_ROWS * widest_out * F32,
-        t * np * 8,
-        t * np * 8,
-        t * np * POINT,
-        t * 2 * max_limit * 8,
+        prod(&[n(cap, 0), F32]),
+        prod(&[2, c.stage_channels(l - 1), 8]),
+        prod(&[WIDEN_COLS, widest_k, F32]),
+        prod(&[TILE_ROWS, widest_out, F32]),
+        prod(&[t, np, 8]),
+        prod(&[t, np, 8]),
+        prod(&[t, np, POINT]),
+        prod(&[t, 2, max_limit, 8]),
     ];
     let mut i = 0;
     while i < shared.len() {
@@ -268,7 +269,7 @@ const fn buffers(c: &ModelConfig, cap: &Capacity, head: usize, tables: bool) -> 
     // Features.
     let mut s = 0;
     while s < l {
-        let bytes = n(cap, s) * feature_width(c, s) * F32;
+        let bytes = prod(&[n(cap, s), feature_width(c, s), F32]);
         let (first, last) = if s == 0 {
             (block_step(0, 0, 0), block_step(1, 0, 1))
         } else if s == 1 || s == l - 1 {
@@ -283,33 +284,34 @@ const fn buffers(c: &ModelConfig, cap: &Capacity, head: usize, tables: bool) -> 
     let mut s = 0;
     while s < l {
         let last = block_step(s, blocks(s) - 1, 2);
-        let bytes = t * n(cap, s) * c.neighbor_limit(s) * IDX;
+        let bytes = prod(&[t, n(cap, s), c.neighbor_limit(s), IDX]);
         p.push(Kind::Neighbors(s as u8), bytes, level_step(s), last);
         if s + 1 < l {
-            let bytes = t * n(cap, s + 1) * c.neighbor_limit(s) * IDX;
+            let bytes = prod(&[t, n(cap, s + 1), c.neighbor_limit(s), IDX]);
             let (first, last) = (level_step(s + 1), block_step(s + 1, 0, 2));
             p.push(Kind::Subsampling(s as u8), bytes, first, last);
         }
         if s >= 1 && s + 1 < l {
             let (first, last) = (decoder_step(c, s, 0), decoder_step(c, s, 1));
-            p.push(Kind::Upsampling(s as u8), t * n(cap, s) * IDX, first, last);
-            let bytes = n(cap, s + 1) * decoder_out(c, s) * F32;
+            let bytes = prod(&[t, n(cap, s), IDX]);
+            p.push(Kind::Upsampling(s as u8), bytes, first, last);
+            let bytes = prod(&[n(cap, s + 1), decoder_out(c, s), F32]);
             p.push(Kind::Coarse(s as u8), bytes, first, last);
         }
         s += 1;
     }
     let n0 = n(cap, 0);
-    let input = n0 * c.backbone.input_dim as usize * F32;
+    let input = prod(&[n0, c.backbone.input_dim as usize, F32]);
     p.push(Kind::Input, input, STEM_STEP, STEM_STEP);
-    let stem = n0 * c.backbone.init_dim as usize * F32;
+    let stem = prod(&[n0, c.backbone.init_dim as usize, F32]);
     p.push(Kind::Stem, stem, STEM_STEP, block_step(0, 0, 1));
-    let gathered = KPCONV_CHUNK * k * c.backbone.input_dim as usize * F32;
+    let gathered = prod(&[KPCONV_CHUNK, k, c.backbone.input_dim as usize, F32]);
     p.push(Kind::Gathered(0, 3), gathered, STEM_STEP, STEM_STEP);
     // Blocks.
     let mut s = 0;
     while s < l {
         if s >= 1 {
-            let bytes = n(cap, s) * c.stage_channels(s - 1) * F32;
+            let bytes = prod(&[n(cap, s), c.stage_channels(s - 1), F32]);
             let (first, last) = (block_step(s, 0, 0), block_step(s, 1, 1));
             p.push(Kind::Strided(s as u8), bytes, first, last);
         }
@@ -328,10 +330,11 @@ const fn buffers(c: &ModelConfig, cap: &Capacity, head: usize, tables: bool) -> 
                 block_step(s, b, 2),
                 block_step(s, b, 3),
             );
-            p.push(Kind::Unary1(sb, bb), supports * mid * F32, s1, s2);
-            p.push(Kind::Conv(sb, bb), n(cap, s) * mid * F32, s2, s3);
-            p.push(Kind::Unary2(sb, bb), n(cap, s) * c_out * F32, s3, s3);
-            p.push(Kind::Gathered(sb, bb), KPCONV_CHUNK * k * mid * F32, s2, s2);
+            p.push(Kind::Unary1(sb, bb), prod(&[supports, mid, F32]), s1, s2);
+            p.push(Kind::Conv(sb, bb), prod(&[n(cap, s), mid, F32]), s2, s3);
+            p.push(Kind::Unary2(sb, bb), prod(&[n(cap, s), c_out, F32]), s3, s3);
+            let gathered = prod(&[KPCONV_CHUNK, k, mid, F32]);
+            p.push(Kind::Gathered(sb, bb), gathered, s2, s2);
             b += 1;
         }
         s += 1;
@@ -346,7 +349,8 @@ const fn buffers(c: &ModelConfig, cap: &Capacity, head: usize, tables: bool) -> 
 pub struct Plan {
     buffers: [Buffer; MAX_BUFFERS],
     count: usize,
-    /// Bytes of the planned arena (the end of the highest buffer).
+    /// Bytes of the planned arena (the end of the highest buffer; `usize::MAX` when it does
+    /// not fit in the address space, see [`crate::workspace::size`]).
     pub bytes: usize,
 }
 
@@ -385,12 +389,11 @@ impl Plan {
     /// buffer goes to the lowest aligned offset free of every placed buffer it meets.
     const fn place(&mut self) {
         let mut best = *self;
-        best.bytes = usize::MAX;
         let mut rule = 0;
         while rule < 3 {
             let mut p = *self;
             p.place_by(rule);
-            if p.bytes < best.bytes {
+            if rule == 0 || p.bytes < best.bytes {
                 best = p;
             }
             rule += 1;
@@ -398,23 +401,31 @@ impl Plan {
         *self = best;
     }
 
-    const fn key(&self, i: usize, rule: usize) -> usize {
+    /// Sort key of buffer `i` under `rule`, in u64: size × lifetime exceeds 32 bits for
+    /// buffers that do not, and the order (hence the plan) must be the same on every target.
+    const fn key(&self, i: usize, rule: usize) -> u64 {
         let b = &self.buffers[i];
+        let size = b.padded() as u64;
         match rule {
-            0 => b.padded(),
-            1 => b.padded() * (b.last - b.first + 1) as usize,
+            0 => size,
+            1 => size.saturating_mul((b.last - b.first) as u64 + 1),
             _ => match b.kind {
-                Kind::Head => usize::MAX,
-                _ => b.padded(),
+                Kind::Head => u64::MAX,
+                _ => size,
             },
         }
     }
 
     const fn place_by(&mut self, rule: usize) {
         let count = self.count;
+        // Padded sizes and sort keys, computed once.
+        let mut padded = [0usize; MAX_BUFFERS];
+        let mut keys = [0u64; MAX_BUFFERS];
         let mut order = [0usize; MAX_BUFFERS];
         let mut i = 0;
         while i < count {
+            padded[i] = self.buffers[i].padded();
+            keys[i] = self.key(i, rule);
             order[i] = i;
             i += 1;
         }
@@ -422,7 +433,7 @@ impl Plan {
         let mut i = 1;
         while i < count {
             let mut j = i;
-            while j > 0 && self.key(order[j - 1], rule) < self.key(order[j], rule) {
+            while j > 0 && keys[order[j - 1]] < keys[order[j]] {
                 let t = order[j - 1];
                 order[j - 1] = order[j];
                 order[j] = t;
@@ -430,24 +441,24 @@ impl Plan {
             }
             i += 1;
         }
-        let mut top = 0;
+        let mut top: usize = 0;
         let mut placed = 0;
         while placed < count {
             let b = order[placed];
-            let size = self.buffers[b].padded();
-            let mut offset = 0;
-            // Raise the offset past every conflict until none is left.
-            let mut moved = true;
+            let size = padded[b];
+            let mut offset: usize = 0;
+            // Raise the offset past every conflict until none is left (an empty buffer has
+            // none).
+            let mut moved = size > 0;
             while moved {
                 moved = false;
                 let mut q = 0;
                 while q < placed {
                     let o = &self.buffers[order[q]];
-                    let end = o.offset + o.padded();
-                    if size > 0
-                        && o.padded() > 0
+                    let end = o.offset.saturating_add(padded[order[q]]);
+                    if padded[order[q]] > 0
                         && o.meets(&self.buffers[b])
-                        && o.offset < offset + size
+                        && o.offset < offset.saturating_add(size)
                         && offset < end
                     {
                         offset = end;
@@ -457,9 +468,7 @@ impl Plan {
                 }
             }
             self.buffers[b].offset = offset;
-            if offset + size > top {
-                top = offset + size;
-            }
+            top = max(top, offset.saturating_add(size));
             placed += 1;
         }
         self.bytes = top;
@@ -587,7 +596,7 @@ fn range(b: &Buffer, len: usize) -> core::ops::Range<usize> {
     if b.bytes == 0 {
         len..len
     } else {
-        b.offset..b.offset + b.bytes
+        b.offset..b.offset.saturating_add(b.bytes)
     }
 }
 

@@ -2,6 +2,7 @@
 
 use crate::config::ModelConfig;
 use crate::workspace::Capacity;
+use crate::workspace::size::prod;
 
 /// Columns of a weight block widened from f16 at a time.
 pub const WIDEN_COLS: usize = 64;
@@ -39,7 +40,7 @@ pub const fn max_kpconv_in(c: &ModelConfig) -> usize {
 
 /// Widest linear-layer input (decoder: 3·c_{L−2} ≤ 3·c_{L−1}/2; unary layers ≤ c_{L−1}).
 pub const fn max_linear_in(c: &ModelConfig) -> usize {
-    3 * c.stage_channels(c.num_stages() - 2)
+    prod(&[3, c.stage_channels(c.num_stages() - 2)])
 }
 
 /// Bytes of the arena the standalone [`crate::backbone::forward`] takes (tables given).

@@ -5,6 +5,7 @@
 //! matching streams its score matrix (facts §5.3) and spectral denoising recomputes `M`.
 
 use crate::config::ModelConfig;
+use crate::workspace::size::prod;
 use crate::workspace::{Capacity, Region};
 
 const F32: usize = 4;
@@ -39,6 +40,9 @@ pub(crate) mod index {
     pub const COUNT: usize = 20;
 }
 
+/// Number of matching regions ([`region`] is `Some` below it).
+pub const REGIONS: usize = index::COUNT;
+
 /// The `i`-th matching region, or `None` past the last. Sizes: `N_f` = `cap.level(1)`,
 /// `M` = `cap.superpoints(c)`, `K`, `N_c`; with a skeleton branch also `N_s`, `N_cs` and `N_k`
 /// (their regions are empty without one).
@@ -65,29 +69,32 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
     };
     let rows = max(m, ns);
     let list: [(&'static str, usize); index::COUNT] = [
-        ("matching.point_to_node", 2 * nf * U32),
-        ("matching.node_sizes", 2 * m * U32),
-        ("matching.knn", 2 * m * k * U32),
-        ("matching.ref_index", nc * U32),
-        ("matching.src_index", nc * U32),
-        ("matching.scores", nc * F32),
-        ("matching.ref_patches", nc * k * U32),
-        ("matching.src_patches", nc * k * U32),
-        ("matching.skeletal.ref_index", ncs * U32),
-        ("matching.skeletal.src_index", ncs * U32),
-        ("matching.skeletal.scores", ncs * F32),
-        ("matching.skeletal.accepted", nk * U32),
-        ("matching.scratch.keys", nf * F32),
-        ("matching.scratch.order", nf * U32),
-        ("matching.scratch.offsets", m * U32),
-        ("matching.scratch.node_sq", m * F32),
+        ("matching.point_to_node", prod(&[2, nf, U32])),
+        ("matching.node_sizes", prod(&[2, m, U32])),
+        ("matching.knn", prod(&[2, m, k, U32])),
+        ("matching.ref_index", prod(&[nc, U32])),
+        ("matching.src_index", prod(&[nc, U32])),
+        ("matching.scores", prod(&[nc, F32])),
+        ("matching.ref_patches", prod(&[nc, k, U32])),
+        ("matching.src_patches", prod(&[nc, k, U32])),
+        ("matching.skeletal.ref_index", prod(&[ncs, U32])),
+        ("matching.skeletal.src_index", prod(&[ncs, U32])),
+        ("matching.skeletal.scores", prod(&[ncs, F32])),
+        ("matching.skeletal.accepted", prod(&[nk, U32])),
+        ("matching.scratch.keys", prod(&[nf, F32])),
+        ("matching.scratch.order", prod(&[nf, U32])),
+        ("matching.scratch.offsets", prod(&[m, U32])),
+        ("matching.scratch.node_sq", prod(&[m, F32])),
         (
             "matching.scratch.sums",
-            crate::matching::superpoint::sums_len(rows, rows) * F32,
+            prod(&[crate::matching::superpoint::sums_len(rows, rows), F32]),
         ),
-        ("matching.scratch.eigen", 2 * ncs * F32),
+        ("matching.scratch.eigen", prod(&[2, ncs, F32])),
         ("matching.scratch.alive", ncs),
-        ("matching.scratch.select", if skel { k * F32 } else { 0 }),
+        (
+            "matching.scratch.select",
+            if skel { prod(&[k, F32]) } else { 0 },
+        ),
     ];
     crate::workspace::listed(&list, i)
 }

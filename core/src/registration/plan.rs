@@ -7,6 +7,7 @@
 use crate::config::ModelConfig;
 use crate::input::Point;
 use crate::registration::optimal_transport::VECTORS;
+use crate::workspace::size::prod;
 use crate::workspace::{Capacity, Region};
 
 const F32: usize = 4;
@@ -37,6 +38,9 @@ pub const fn verification(c: &ModelConfig, cap: &Capacity) -> usize {
     )
 }
 
+/// Number of registration regions ([`region`] is `Some` below it).
+pub const REGIONS: usize = 22;
+
 /// The `i`-th registration region, or `None` past the last. Order is the order
 /// [`crate::registration::register`] takes them in.
 pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region> {
@@ -46,29 +50,30 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
     let corr = correspondences(c, cap);
     let top = min(c.registration.topk as usize, k);
     let verify = verification(c, cap);
-    let list: [(&'static str, usize); 22] = [
-        ("registration.ref_feats", k * width * F32),
-        ("registration.src_feats", k * width * F32),
-        ("registration.scores", k * k * F32),
-        ("registration.transport", n * n * F32),
-        ("registration.kernel", n * n * F32),
-        ("registration.kernel_t", n * n * F32),
-        ("registration.vectors", VECTORS * n * F64),
-        ("registration.masks", 2 * k),
-        ("registration.assignment", k * k * F32),
-        ("registration.selection", k * k),
-        ("registration.topk_scores", k * top * F32),
-        ("registration.topk_slots", k * top * U32),
-        ("registration.ref_corr_points", corr * POINT),
-        ("registration.src_corr_points", corr * POINT),
-        ("registration.corr_scores", corr * F32),
-        ("registration.weights", corr * F32),
-        ("registration.chunk_starts", corr.div_ceil(32) * U32),
-        ("registration.verify_scores", verify * F32),
-        ("registration.verify_index", verify * U32),
-        ("registration.verify_aux", verify * U32),
-        ("registration.verify_ref_points", verify * POINT),
-        ("registration.verify_src_points", verify * POINT),
+    let list: [(&'static str, usize); REGIONS] = [
+        ("registration.ref_feats", prod(&[k, width, F32])),
+        ("registration.src_feats", prod(&[k, width, F32])),
+        ("registration.scores", prod(&[k, k, F32])),
+        ("registration.transport", prod(&[n, n, F32])),
+        ("registration.kernel", prod(&[n, n, F32])),
+        ("registration.kernel_t", prod(&[n, n, F32])),
+        ("registration.vectors", prod(&[VECTORS, n, F64])),
+        ("registration.masks", prod(&[2, k])),
+        ("registration.assignment", prod(&[k, k, F32])),
+        ("registration.selection", prod(&[k, k])),
+        ("registration.topk_scores", prod(&[k, top, F32])),
+        ("registration.topk_slots", prod(&[k, top, U32])),
+        ("registration.ref_corr_points", prod(&[corr, POINT])),
+        ("registration.src_corr_points", prod(&[corr, POINT])),
+        ("registration.corr_scores", prod(&[corr, F32])),
+        ("registration.weights", prod(&[corr, F32])),
+        // `corr` is a u32 count, never saturated: the division cannot shrink an overflow.
+        ("registration.chunk_starts", prod(&[corr.div_ceil(32), U32])),
+        ("registration.verify_scores", prod(&[verify, F32])),
+        ("registration.verify_index", prod(&[verify, U32])),
+        ("registration.verify_aux", prod(&[verify, U32])),
+        ("registration.verify_ref_points", prod(&[verify, POINT])),
+        ("registration.verify_src_points", prod(&[verify, POINT])),
     ];
     crate::workspace::listed(&list, i)
 }

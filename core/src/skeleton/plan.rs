@@ -2,6 +2,7 @@
 
 use crate::backbone::plan::WIDEN_COLS;
 use crate::config::ModelConfig;
+use crate::workspace::size::prod;
 use crate::workspace::{Capacity, Region};
 
 const F32: usize = 4;
@@ -9,6 +10,9 @@ const F32: usize = 4;
 const fn max(a: usize, b: usize) -> usize {
     if a > b { a } else { b }
 }
+
+/// Number of SEM regions ([`region`] is `Some` below it).
+pub const REGIONS: usize = 8;
 
 /// The `i`-th SEM region, or `None` past the last. Order is the order
 /// [`crate::skeleton::extract`] takes them in.
@@ -19,18 +23,18 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
     let ch = if on { c.coarse_channels() } else { 0 };
     let h1 = c.skeleton.mlp_hidden[0] as usize;
     let h2 = c.skeleton.mlp_hidden[1] as usize;
-    let list: [(&'static str, usize); 8] = [
-        ("skeleton.points", 2 * ns * 3 * F32),
-        ("skeleton.radii", 2 * ns * F32),
-        ("skeleton.feats", 2 * ns * ch * F32),
-        ("skeleton.hidden1", n * h1 * F32),
-        ("skeleton.hidden2", n * h2 * F32),
-        ("skeleton.weights", 2 * n * ns * F32),
-        ("skeleton.distances", n * F32),
+    let list: [(&'static str, usize); REGIONS] = [
+        ("skeleton.points", prod(&[2, ns, 3, F32])),
+        ("skeleton.radii", prod(&[2, ns, F32])),
+        ("skeleton.feats", prod(&[2, ns, ch, F32])),
+        ("skeleton.hidden1", prod(&[n, h1, F32])),
+        ("skeleton.hidden2", prod(&[n, h2, F32])),
+        ("skeleton.weights", prod(&[2, n, ns, F32])),
+        ("skeleton.distances", prod(&[n, F32])),
         (
             "skeleton.widen",
             if on {
-                WIDEN_COLS * max(ch, max(h1, h2)) * F32
+                prod(&[WIDEN_COLS, max(ch, max(h1, h2)), F32])
             } else {
                 0
             },

@@ -10,6 +10,7 @@ use crate::transformer::embedding::{
     ANGLE_TABLE_ENTRIES, DISTANCE_TABLE_ENTRIES, scalar_stride, table_elems,
 };
 use crate::transformer::tables::TABLE_CHUNK;
+use crate::workspace::size::{prod, sum};
 use crate::workspace::{Capacity, Region};
 
 const F32: usize = 4;
@@ -24,8 +25,14 @@ const fn max(a: usize, b: usize) -> usize {
 
 /// Tokens per cloud at capacity: superpoints plus the model's skeleton points.
 pub const fn tokens(c: &ModelConfig, cap: &Capacity) -> usize {
-    cap.superpoints(c) as usize + c.skeleton.num_skeleton as usize
+    sum(&[
+        cap.superpoints(c) as usize,
+        c.skeleton.num_skeleton as usize,
+    ])
 }
+
+/// Number of transformer regions ([`region`] is `Some` below it).
+pub const REGIONS: usize = 41;
 
 /// The `i`-th transformer region, or `None` past the last. Order is the order
 /// `transformer::forward` takes them in.
@@ -37,72 +44,99 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
     let k = t.angle_k as usize;
     let skel = c.skeleton.num_skeleton > 0;
     let ks = if skel { c.skeleton.k_s as usize } else { 0 };
-    let list: [(&'static str, usize); 41] = [
-        ("transformer.tokens", 2 * l * 3 * F32),
-        ("transformer.x", 2 * l * d * F32),
-        ("transformer.pos_enc", on(skel, 2 * l * d * F32)),
-        ("transformer.q", l * d * F32),
-        ("transformer.k", l * d * F32),
-        ("transformer.v", l * d * F32),
-        ("transformer.attn", l * d * F32),
-        ("transformer.z", l * d * F32),
-        ("transformer.hidden", l * 2 * d * F32),
-        ("transformer.row_embedding", l * d * F32),
-        ("transformer.row_skeleton", on(skel, l * d * F32)),
+    let list: [(&'static str, usize); REGIONS] = [
+        ("transformer.tokens", prod(&[2, l, 3, F32])),
+        ("transformer.x", prod(&[2, l, d, F32])),
+        ("transformer.pos_enc", on(skel, prod(&[2, l, d, F32]))),
+        ("transformer.q", prod(&[l, d, F32])),
+        ("transformer.k", prod(&[l, d, F32])),
+        ("transformer.v", prod(&[l, d, F32])),
+        ("transformer.attn", prod(&[l, d, F32])),
+        ("transformer.z", prod(&[l, d, F32])),
+        ("transformer.hidden", prod(&[l, 2, d, F32])),
+        ("transformer.row_embedding", prod(&[l, d, F32])),
+        ("transformer.row_skeleton", on(skel, prod(&[l, d, F32]))),
         (
             "transformer.scores",
-            max((1 + CROSS_BLOCK) * l * h, CROSS_BLOCK * l) * F32,
+            prod(&[
+                max(prod(&[1 + CROSS_BLOCK, l, h]), prod(&[CROSS_BLOCK, l])),
+                F32,
+            ]),
         ),
-        ("transformer.fold", (CROSS_BLOCK + 1) * h * d * F32),
-        ("transformer.layer_weights", (4 * d * d + d) * F32),
-        ("transformer.skel_fold", on(skel, CROSS_BLOCK * h * d * F32)),
-        ("transformer.skel_z", on(skel, CROSS_BLOCK * h * d * F32)),
+        ("transformer.fold", prod(&[CROSS_BLOCK + 1, h, d, F32])),
+        (
+            "transformer.layer_weights",
+            prod(&[sum(&[prod(&[4, d, d]), d]), F32]),
+        ),
+        (
+            "transformer.skel_fold",
+            on(skel, prod(&[CROSS_BLOCK, h, d, F32])),
+        ),
+        (
+            "transformer.skel_z",
+            on(skel, prod(&[CROSS_BLOCK, h, d, F32])),
+        ),
         (
             "transformer.skel_tables",
-            on(skel, CROSS_BLOCK * ANGLE_TABLE_ENTRIES * h * F32),
+            on(skel, prod(&[CROSS_BLOCK, ANGLE_TABLE_ENTRIES, h, F32])),
         ),
         (
             "transformer.skel_angle_basis",
-            on(skel, (ANGLE_TABLE_ENTRIES + d) * BASIS_MAX * F32),
+            on(
+                skel,
+                prod(&[sum(&[ANGLE_TABLE_ENTRIES, d]), BASIS_MAX, F32]),
+            ),
         ),
         (
             "transformer.skel_basis_block",
-            on(skel, CROSS_BLOCK * h * BASIS_MAX * F32),
+            on(skel, prod(&[CROSS_BLOCK, h, BASIS_MAX, F32])),
         ),
         (
             "transformer.dist_basis",
-            (DISTANCE_TABLE_ENTRIES + d) * BASIS_MAX * F32,
+            prod(&[sum(&[DISTANCE_TABLE_ENTRIES, d]), BASIS_MAX, F32]),
         ),
-        ("transformer.dist_fold", CROSS_BLOCK * h * BASIS_MAX * F32),
-        ("transformer.dist_row", h * DISTANCE_TABLE_ENTRIES * F32),
-        ("transformer.geometry.sq", 2 * l * F32),
-        ("transformer.geometry.angle_knn", 2 * l * k * 4),
-        ("transformer.geometry.skel_knn", 2 * l * ks * 4),
-        ("transformer.geometry.rho", 2 * l * F32),
-        ("transformer.geometry.rho_pe", on(skel, 2 * l * d * F32)),
+        (
+            "transformer.dist_fold",
+            prod(&[CROSS_BLOCK, h, BASIS_MAX, F32]),
+        ),
+        (
+            "transformer.dist_row",
+            prod(&[h, DISTANCE_TABLE_ENTRIES, F32]),
+        ),
+        ("transformer.geometry.sq", prod(&[2, l, F32])),
+        ("transformer.geometry.angle_knn", prod(&[2, l, k, 4])),
+        ("transformer.geometry.skel_knn", prod(&[2, l, ks, 4])),
+        ("transformer.geometry.rho", prod(&[2, l, F32])),
+        (
+            "transformer.geometry.rho_pe",
+            on(skel, prod(&[2, l, d, F32])),
+        ),
         (
             "transformer.geometry.rho_basis",
-            on(skel, 2 * l * BASIS_MAX * F32),
+            on(skel, prod(&[2, l, BASIS_MAX, F32])),
         ),
         (
             "transformer.geometry.rho_nodes",
-            on(skel, 2 * BASIS_MAX * d * F32),
+            on(skel, prod(&[2, BASIS_MAX, d, F32])),
         ),
-        ("transformer.geometry.lanes", 2 * (3 + 3 * ks) * l * F32),
-        ("transformer.select.indices", max(k + 1, ks) * 4),
-        ("transformer.select.keys", max(k + 1, ks) * F32),
-        ("transformer.div_term", d / 2 * F32),
-        ("transformer.tables", table_elems(c) * F32),
-        ("transformer.row_scalars", l * scalar_stride(c) * F32),
-        ("transformer.row_cells", 2 * (1 + k + ks) * l * 4),
-        ("transformer.exact.pe", max(l, TABLE_CHUNK) * d * F32),
-        ("transformer.exact.proj", l * d * F32),
-        ("transformer.exact.acc", l * d * F32),
+        ("transformer.geometry.lanes", prod(&[2, 3 + 3 * ks, l, F32])),
+        ("transformer.select.indices", prod(&[max(k + 1, ks), 4])),
+        ("transformer.select.keys", prod(&[max(k + 1, ks), F32])),
+        ("transformer.div_term", prod(&[d / 2, F32])),
+        ("transformer.tables", prod(&[table_elems(c), F32])),
+        ("transformer.row_scalars", prod(&[l, scalar_stride(c), F32])),
+        ("transformer.row_cells", prod(&[2, 1 + k + ks, l, 4])),
+        ("transformer.exact.pe", prod(&[max(l, TABLE_CHUNK), d, F32])),
+        ("transformer.exact.proj", prod(&[l, d, F32])),
+        ("transformer.exact.acc", prod(&[l, d, F32])),
         (
             "transformer.widen",
-            WIDEN_COLS * max(c.coarse_channels(), 2 * d) * F32,
+            prod(&[WIDEN_COLS, max(c.coarse_channels(), 2 * d), F32]),
         ),
-        ("transformer.feats", 2 * l * t.output_dim as usize * F32),
+        (
+            "transformer.feats",
+            prod(&[2, l, t.output_dim as usize, F32]),
+        ),
     ];
     crate::workspace::listed(&list, i)
 }
