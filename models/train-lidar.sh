@@ -22,6 +22,10 @@ SPEAL=${SPEAL:-$ROOT/target/release/speal}
 # glibc keeps freed memory for reuse (about a third of a step otherwise goes to page faults).
 export GLIBC_TUNABLES=glibc.malloc.mmap_threshold=4294967295:glibc.malloc.trim_threshold=68719476736:glibc.malloc.top_pad=1073741824
 export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-1}
+# Adam's initial learning rate: 1e-4 (the official value) until step 751 (SPEAL) and 851
+# (ablation) of the present runs, 5e-4 since: the CPU budget is ~10 000 steps, not the
+# official ~200 000 (the log's "resumed" lines record each change).
+LR=${LR:-5e-4}
 
 preset() {
     case $1 in
@@ -61,7 +65,7 @@ PY
 speal | geo)
     run=$1; shift
     exec "$SPEAL" train --preset "$(preset $run)" --dataset "$DATA/train" --val "$DATA/val" \
-        --out "$RUNS/$run" --steps 100000 --point-limit 8000 --lr 1e-4 --decay-epochs 4 \
+        --out "$RUNS/$run" --steps 100000 --point-limit 8000 --lr "$LR" --decay-epochs 4 \
         --rotation gravity --max-tilt-deg 5 \
         --checkpoint-minutes 10 --val-every 500 --val-limit 24 --quiet "$@"
     ;;

@@ -81,6 +81,9 @@
 // The workspace for the capacity exceeds the address space (lower the capacity).
 #define SPEAL_ERR_WORKSPACE_TOO_LARGE 27
 
+// A coordinate beyond the range f32 resolves at the model's scale (subtract an offset first).
+#define SPEAL_ERR_COORDINATE_OUT_OF_RANGE 28
+
 // Null pointer argument.
 #define SPEAL_ERR_NULL_ARGUMENT 30
 
@@ -244,11 +247,13 @@ const char *speal_error_describe(int32_t code);
 // `float` steps by 0.5 m) must first be moved to a local origin `o` in `double` (e.g. the
 // reference's centroid, or the LAS header offset): pass `p − o` for both clouds, then the
 // transform in the input frame is `R` with translation `t + o − R·o` (computed in `double`),
-// as `speal register` does beyond 16 384 m.
+// as `speal register` does. The engine refuses any coordinate beyond the model's limit
+// (`init_voxel_size · 2¹⁷`: 3.3 km at 2.5 cm voxels, 39 km at 0.3 m, where the `float` step
+// reaches 1/64 of a voxel) with `SPEAL_ERR_COORDINATE_OUT_OF_RANGE`.
 //
 // # Safety
 // `model` must come from `speal_model_open`; `cap` readable; `workspace` writable for
-// `workspace_len` bytes; `src` / `ref_points` readable for `3 × n` floats; `outputs`, if
+// `workspace_len` bytes; `src` / `ref_points` readable for `3 × n` floats (null with n = 0: an empty cloud); `outputs`, if
 // non-null, readable and its arrays as documented in `SpealOutputs`; `result` writable. No
 // argument may alias another.
 int32_t speal_register(const struct SpealModel *model,

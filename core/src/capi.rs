@@ -71,6 +71,8 @@ pub const SPEAL_ERR_INVALID_CAPACITY: i32 = 25;
 pub const SPEAL_ERR_NON_FINITE_FEATURE: i32 = 26;
 /// The workspace for the capacity exceeds the address space (lower the capacity).
 pub const SPEAL_ERR_WORKSPACE_TOO_LARGE: i32 = 27;
+/// A coordinate beyond the range f32 resolves at the model's scale (subtract an offset first).
+pub const SPEAL_ERR_COORDINATE_OUT_OF_RANGE: i32 = 28;
 /// Null pointer argument.
 pub const SPEAL_ERR_NULL_ARGUMENT: i32 = 30;
 /// Internal consistency check failed (a bug, not an input problem).
@@ -84,7 +86,7 @@ const _: () = {
     let key = TensorKey::new(Scope::Root, "");
     let s = Shape::SCALAR;
     let c = CloudId::Ref;
-    let checks: [(Error, i32); 22] = [
+    let checks: [(Error, i32); 23] = [
         (Error::Internal, SPEAL_ERR_INTERNAL),
         (Error::BadMagic, SPEAL_ERR_BAD_MAGIC),
         (
@@ -160,6 +162,15 @@ const _: () = {
             SPEAL_ERR_INVALID_CAPACITY,
         ),
         (Error::WorkspaceTooLarge, SPEAL_ERR_WORKSPACE_TOO_LARGE),
+        (
+            Error::CoordinateOutOfRange {
+                cloud: c,
+                index: 0,
+                value: 0.0,
+                limit: 0.0,
+            },
+            SPEAL_ERR_COORDINATE_OUT_OF_RANGE,
+        ),
         (Error::NullArgument, SPEAL_ERR_NULL_ARGUMENT),
         (Error::BadMagic, 1),
     ];
@@ -440,11 +451,13 @@ unsafe fn copy_out<T: Copy>(src: &[T], dst: *mut T, max: u32) -> Result<(), Erro
 /// `float` steps by 0.5 m) must first be moved to a local origin `o` in `double` (e.g. the
 /// reference's centroid, or the LAS header offset): pass `p − o` for both clouds, then the
 /// transform in the input frame is `R` with translation `t + o − R·o` (computed in `double`),
-/// as `speal register` does beyond 16 384 m.
+/// as `speal register` does. The engine refuses any coordinate beyond the model's limit
+/// (`init_voxel_size · 2¹⁷`: 3.3 km at 2.5 cm voxels, 39 km at 0.3 m, where the `float` step
+/// reaches 1/64 of a voxel) with `SPEAL_ERR_COORDINATE_OUT_OF_RANGE`.
 ///
 /// # Safety
 /// `model` must come from `speal_model_open`; `cap` readable; `workspace` writable for
-/// `workspace_len` bytes; `src` / `ref_points` readable for `3 × n` floats; `outputs`, if
+/// `workspace_len` bytes; `src` / `ref_points` readable for `3 × n` floats (null with n = 0: an empty cloud); `outputs`, if
 /// non-null, readable and its arrays as documented in `SpealOutputs`; `result` writable. No
 /// argument may alias another.
 #[unsafe(no_mangle)]
@@ -519,11 +532,12 @@ pub unsafe extern "C" fn speal_register_staged(
     context: *mut c_void,
 ) -> i32 {
     code((|| {
+        // A null cloud with length 0 is an empty cloud, refused as such by the engine.
         if model.is_null()
             || cap.is_null()
             || workspace.is_null()
-            || src.is_null()
-            || ref_points.is_null()
+            || (src.is_null() && n_src != 0)
+            || (ref_points.is_null() && n_ref != 0)
             || result.is_null()
         {
             return Err(Error::NullArgument);
@@ -535,14 +549,21 @@ pub unsafe extern "C" fn speal_register_staged(
                 required: align_of::<f32>() as u32,
             });
         }
-        // SAFETY: non-null, aligned and valid per the caller's contract; `[f32; 3]` has the
-        // alignment of `f32` and no padding.
-        let (model, cap, src, rp, ws) = unsafe {
+        let cloud = |p: *const f32, n: usize| -> &[crate::input::Point] {
+            if n == 0 {
+                &[]
+            } else {
+                // SAFETY: non-null (checked above), aligned and readable for `3 × n` floats per
+                // the caller's contract; `[f32; 3]` has the alignment of `f32` and no padding.
+                unsafe { core::slice::from_raw_parts(p.cast::<crate::input::Point>(), n) }
+            }
+        };
+        let (src, rp) = (cloud(src, n_src), cloud(ref_points, n_ref));
+        // SAFETY: non-null, aligned and valid per the caller's contract.
+        let (model, cap, ws) = unsafe {
             (
                 &(*model).model,
                 Capacity::from(cap.read()),
-                core::slice::from_raw_parts(src.cast::<crate::input::Point>(), n_src),
-                core::slice::from_raw_parts(ref_points.cast::<crate::input::Point>(), n_ref),
                 core::slice::from_raw_parts_mut(workspace.cast::<u8>(), workspace_len),
             )
         };
@@ -671,4 +692,274 @@ pub unsafe extern "C" fn speal_register_staged(
         unsafe { result.write(r) };
         Ok(())
     })())
+}
+
+/// The entry points on the firmware's `speal-micro` blob and a thinned copy of its pair, and
+/// without a model; the latter also under Miri (`cargo +nightly miri test -p speal-core
+/// --features std,capi --lib capi`), which checks every pointer they read and write.
+#[cfg(all(test, feature = "std"))]
+mod tests {
+    use super::*;
+
+    const BLOB: &[u8] = include_bytes!("../../host-tests/firmware/data/micro.speal");
+    const REF: &[u8] = include_bytes!("../../host-tests/firmware/data/ref.f32");
+    const SRC: &[u8] = include_bytes!("../../host-tests/firmware/data/src.f32");
+
+    /// Every `step`-th point of a raw little-endian f32 cloud, flat.
+    fn thinned(raw: &[u8], step: usize) -> std::vec::Vec<f32> {
+        raw.chunks_exact(12)
+            .step_by(step)
+            .flat_map(|p| {
+                (0..3).map(|a| {
+                    f32::from_le_bytes([p[4 * a], p[4 * a + 1], p[4 * a + 2], p[4 * a + 3]])
+                })
+            })
+            .collect()
+    }
+
+    /// The blob in 8-byte aligned memory, and the model opened from it.
+    fn open(blob: &mut std::vec::Vec<u64>, storage: &mut std::vec::Vec<u64>) -> *const SpealModel {
+        blob.resize(BLOB.len().div_ceil(8), 0);
+        bytemuck::cast_slice_mut::<u64, u8>(blob)[..BLOB.len()].copy_from_slice(BLOB);
+        storage.resize(speal_model_storage_size().div_ceil(8), 0);
+        let mut model = core::ptr::null();
+        // SAFETY: both buffers are live for the test and do not alias; `model` is writable.
+        let rc = unsafe {
+            speal_model_open(
+                blob.as_ptr().cast(),
+                BLOB.len(),
+                storage.as_mut_ptr().cast(),
+                storage.len() * 8,
+                &mut model,
+            )
+        };
+        assert_eq!(rc, SPEAL_OK);
+        model
+    }
+
+    /// The entry points that need no model: null arguments refused before any access,
+    /// descriptions of every code, capacities.
+    #[test]
+    fn entry_points_without_a_model() {
+        let cap = speal_capacity_for_points(100);
+        assert_eq!(cap.points, 100);
+        let mut bytes = 0usize;
+        let mut info = core::mem::MaybeUninit::<SpealModelInfo>::uninit();
+        let mut out = core::ptr::null();
+        let mut result = core::mem::MaybeUninit::<SpealResult>::uninit();
+        let points = [0.5f32; 30];
+        let mut ws = [0u64; 4];
+        // SAFETY: every non-null pointer is live and sized as passed; the null ones are
+        // refused before any access.
+        unsafe {
+            assert_eq!(
+                speal_workspace_bytes(core::ptr::null(), &cap, &mut bytes),
+                30
+            );
+            assert_eq!(speal_model_info(core::ptr::null(), info.as_mut_ptr()), 30);
+            assert_eq!(
+                speal_model_open(core::ptr::null(), 0, ws.as_mut_ptr().cast(), 32, &mut out),
+                30
+            );
+            assert!(out.is_null());
+            // Misaligned storage, then too little of it.
+            let blob = [0u8; 16];
+            let odd = ws.as_mut_ptr().cast::<u8>().add(1).cast();
+            assert_eq!(speal_model_open(blob.as_ptr(), 16, odd, 31, &mut out), 24);
+            assert_eq!(
+                speal_model_open(blob.as_ptr(), 16, ws.as_mut_ptr().cast(), 8, &mut out),
+                23
+            );
+            assert_eq!(
+                speal_register(
+                    core::ptr::null(),
+                    &cap,
+                    ws.as_mut_ptr().cast(),
+                    32,
+                    points.as_ptr(),
+                    10,
+                    points.as_ptr(),
+                    10,
+                    core::ptr::null(),
+                    result.as_mut_ptr()
+                ),
+                30
+            );
+        }
+        for (code, _) in Error::CODES
+            .iter()
+            .copied()
+            .chain([(0, c"ok"), (12345, c"")])
+        {
+            let text = speal_error_describe(code);
+            // SAFETY: a static NUL-terminated string.
+            assert!(!unsafe { core::ffi::CStr::from_ptr(text) }.is_empty());
+        }
+    }
+
+    // Opening the 317 kB blob alone takes Miri over ten minutes: the two tests below run
+    // natively only.
+    #[cfg_attr(miri, ignore)]
+    #[test]
+    fn open_size_and_describe() {
+        let (mut blob, mut storage) = (std::vec::Vec::new(), std::vec::Vec::new());
+        let model = open(&mut blob, &mut storage);
+        let mut info = core::mem::MaybeUninit::<SpealModelInfo>::uninit();
+        // SAFETY: `model` is open; `info` is writable.
+        assert_eq!(
+            unsafe { speal_model_info(model, info.as_mut_ptr()) },
+            SPEAL_OK
+        );
+        // SAFETY: written by the successful call.
+        let info = unsafe { info.assume_init() };
+        assert_eq!(info.num_skeleton, 16);
+        let cap = speal_capacity_for_points(256);
+        let mut bytes = 0usize;
+        // SAFETY: as above; `bytes` is writable.
+        assert_eq!(
+            unsafe { speal_workspace_bytes(model, &cap, &mut bytes) },
+            SPEAL_OK
+        );
+        assert!(bytes > 0);
+        // SAFETY: null pointers are refused before any access.
+        unsafe {
+            assert_eq!(
+                speal_workspace_bytes(model, &cap, core::ptr::null_mut()),
+                30
+            );
+            assert_eq!(
+                speal_model_info(core::ptr::null(), core::ptr::null_mut()),
+                30
+            );
+        }
+        for code in [0, 20, 99, 12345] {
+            let text = speal_error_describe(code);
+            // SAFETY: a static NUL-terminated string.
+            assert!(!unsafe { core::ffi::CStr::from_ptr(text) }.is_empty());
+        }
+        // A truncated blob is a typed error, and `out` stays untouched.
+        let mut other = core::ptr::null();
+        // SAFETY: the first 100 bytes of the live blob; storage live and unaliased.
+        let rc = unsafe {
+            speal_model_open(
+                blob.as_ptr().cast(),
+                100,
+                storage.as_mut_ptr().cast(),
+                storage.len() * 8,
+                &mut other,
+            )
+        };
+        assert_ne!(rc, SPEAL_OK);
+        assert!(other.is_null());
+    }
+
+    #[cfg_attr(miri, ignore)]
+    #[test]
+    fn register_writes_every_output_within_its_array() {
+        let (mut blob, mut storage) = (std::vec::Vec::new(), std::vec::Vec::new());
+        let model = open(&mut blob, &mut storage);
+        let (r, s) = (thinned(REF, 5), thinned(SRC, 5));
+        let (n_ref, n_src) = (r.len() / 3, s.len() / 3);
+        let cap = speal_capacity_for_points(n_ref.max(n_src) as u32);
+        let mut bytes = 0usize;
+        // SAFETY: `model` is open; `bytes` is writable.
+        assert_eq!(
+            unsafe { speal_workspace_bytes(model, &cap, &mut bytes) },
+            SPEAL_OK
+        );
+        let mut ws = std::vec![0u64; bytes.div_ceil(8)];
+        let (max_corr, max_coarse, max_skel) = (4096usize, 256usize, 16usize);
+        let mut corr = [std::vec![0f32; 3 * max_corr], std::vec![0f32; 3 * max_corr]];
+        let mut scores = std::vec![0f32; max_corr];
+        let mut coarse = [std::vec![0u32; max_coarse], std::vec![0u32; max_coarse]];
+        let mut coarse_scores = std::vec![0f32; max_coarse];
+        let mut kinds = std::vec![0u8; max_coarse];
+        let mut skel = [std::vec![0f32; 3 * max_skel], std::vec![0f32; 3 * max_skel]];
+        let mut radii = [std::vec![0f32; max_skel], std::vec![0f32; max_skel]];
+        let [cr, cs] = &mut corr;
+        let [kr, ks] = &mut coarse;
+        let [sr, ss] = &mut skel;
+        let [rr, rs] = &mut radii;
+        let outputs = SpealOutputs {
+            corr_ref_points: cr.as_mut_ptr(),
+            corr_src_points: cs.as_mut_ptr(),
+            corr_scores: scores.as_mut_ptr(),
+            max_correspondences: max_corr as u32,
+            coarse_ref: kr.as_mut_ptr(),
+            coarse_src: ks.as_mut_ptr(),
+            coarse_scores: coarse_scores.as_mut_ptr(),
+            coarse_kinds: kinds.as_mut_ptr(),
+            max_coarse: max_coarse as u32,
+            ref_skeleton_points: sr.as_mut_ptr(),
+            src_skeleton_points: ss.as_mut_ptr(),
+            ref_skeleton_radii: rr.as_mut_ptr(),
+            src_skeleton_radii: rs.as_mut_ptr(),
+            max_skeleton: max_skel as u32,
+        };
+        let mut result = core::mem::MaybeUninit::<SpealResult>::uninit();
+        // SAFETY: every buffer is live, sized as passed, and unaliased.
+        let rc = unsafe {
+            speal_register(
+                model,
+                &cap,
+                ws.as_mut_ptr().cast(),
+                ws.len() * 8,
+                s.as_ptr(),
+                n_src,
+                r.as_ptr(),
+                n_ref,
+                &outputs,
+                result.as_mut_ptr(),
+            )
+        };
+        assert_eq!(rc, SPEAL_OK, "{:?}", Error::describe_code_c(rc));
+        // SAFETY: written by the successful call.
+        let result = unsafe { result.assume_init() };
+        assert!(result.transform.iter().all(|x| x.is_finite()));
+        assert!(result.num_correspondences as usize <= max_corr);
+        assert_eq!(result.num_skeleton, 16);
+        assert!(result.num_coarse as usize <= max_coarse);
+        assert!(kinds[..result.num_coarse as usize].iter().all(|&k| k <= 1));
+        // Null clouds: an empty cloud when the length is 0, a null argument otherwise.
+        let mut unread = core::mem::MaybeUninit::<SpealResult>::uninit();
+        let (w, n) = (ws.as_mut_ptr().cast(), ws.len() * 8);
+        let none = core::ptr::null();
+        // SAFETY: as above; the null pointers are never read.
+        let (empty, null) = unsafe {
+            (
+                speal_register(
+                    model,
+                    &cap,
+                    w,
+                    n,
+                    none,
+                    0,
+                    r.as_ptr(),
+                    n_ref,
+                    none.cast(),
+                    unread.as_mut_ptr(),
+                ),
+                speal_register(
+                    model,
+                    &cap,
+                    w,
+                    n,
+                    none,
+                    n_src,
+                    r.as_ptr(),
+                    n_ref,
+                    none.cast(),
+                    unread.as_mut_ptr(),
+                ),
+            )
+        };
+        assert_eq!(
+            empty,
+            Error::EmptyCloud {
+                cloud: crate::error::CloudId::Src
+            }
+            .code()
+        );
+        assert_eq!(null, Error::NullArgument.code());
+    }
 }

@@ -526,6 +526,14 @@ impl ModelConfig {
         self.backbone.num_stages as usize
     }
 
+    /// The largest |coordinate| the model accepts, metres: `init_voxel_size · 2¹⁷`, where the
+    /// f32 step reaches 1/64 of the first voxel (3.3 km at 2.5 cm voxels, 39 km at 0.3 m).
+    /// Beyond it grid cells and neighbour radii lose their meaning, so inputs are refused
+    /// ([`crate::Error::CoordinateOutOfRange`]) rather than registered wrong.
+    pub const fn coordinate_limit(&self) -> f32 {
+        self.backbone.init_voxel_size * 131_072.0
+    }
+
     /// Grid-subsampling voxel of stage `s` (stage 0 is the input as given).
     pub const fn voxel_size(&self, s: usize) -> f32 {
         self.backbone.init_voxel_size * (1u32 << s) as f32

@@ -81,7 +81,7 @@ impl fmt::Display for Shortage {
 ///
 /// Blob errors come from [`crate::blob`] and [`crate::Model::open`]; input errors from
 /// validating the clouds against the model and the [`crate::workspace::Capacity`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 #[non_exhaustive]
 pub enum Error {
     /// The blob does not start with [`crate::blob::MAGIC`].
@@ -197,6 +197,19 @@ pub enum Error {
     /// The workspace for the capacity does not fit in the target's address space (more than
     /// `isize::MAX` bytes, e.g. a large capacity on a 32-bit target).
     WorkspaceTooLarge,
+    /// A coordinate lies farther from the origin than f32 resolves at the model's scale
+    /// ([`crate::ModelConfig::coordinate_limit`]): georeferenced coordinates (UTM, ECEF) or
+    /// the wrong units.
+    CoordinateOutOfRange {
+        /// Which cloud.
+        cloud: CloudId,
+        /// Index of the first offending point.
+        index: u32,
+        /// The offending coordinate, metres.
+        value: f32,
+        /// The model's limit, metres.
+        limit: f32,
+    },
 }
 
 impl Error {
@@ -222,8 +235,21 @@ impl Error {
             Error::InvalidCapacity { .. } => 25,
             Error::NonFiniteFeature { .. } => 26,
             Error::WorkspaceTooLarge => 27,
+            Error::CoordinateOutOfRange { .. } => 28,
             Error::NullArgument => 30,
             Error::Internal => 99,
+        }
+    }
+
+    /// The cloud an input error is about, if it is about one.
+    pub const fn cloud(&self) -> Option<CloudId> {
+        match *self {
+            Error::EmptyCloud { cloud }
+            | Error::NonFiniteCoordinate { cloud, .. }
+            | Error::CoordinateOutOfRange { cloud, .. }
+            | Error::NonFiniteFeature { cloud }
+            | Error::TooFewPoints { cloud, .. } => Some(cloud),
+            _ => None,
         }
     }
 
@@ -256,6 +282,10 @@ impl Error {
         (
             27,
             c"the workspace for this capacity exceeds the address space: lower the capacity",
+        ),
+        (
+            28,
+            c"coordinate beyond the range f32 resolves at the model's scale",
         ),
         (30, c"null pointer argument"),
         (99, c"internal consistency check failed"),
@@ -336,6 +366,19 @@ impl fmt::Display for Error {
                 needed,
                 capacity,
             } => write!(f, ": {needed} {what} needed, capacity {capacity}"),
+            Error::CoordinateOutOfRange {
+                cloud,
+                index,
+                value,
+                limit,
+            } => write!(
+                f,
+                ": {} cloud, point {index} has a coordinate of {value:e} m, beyond ±{limit} m \
+                 (where the f32 step reaches 1/64 of the model's first voxel): subtract a \
+                 common offset from both clouds in f64 first (e.g. the reference's centroid) \
+                 and compose it back into the transform, or check the units",
+                cloud.name()
+            ),
             Error::WorkspaceTooLarge => write!(
                 f,
                 " (at most {} bytes on this {}-bit target)",

@@ -7,9 +7,10 @@ use crate::workspace::Capacity;
 /// A point: x, y, z in metres.
 pub type Point = [f32; 3];
 
-/// Checks one cloud: not empty, every coordinate finite, within capacity, and at least as many
-/// points as a patch needs (level 1 never has more points than level 0, so fewer input points
-/// than K can never yield K fine points).
+/// Checks one cloud: not empty, every coordinate finite and within
+/// [`ModelConfig::coordinate_limit`], within capacity, and at least as many points as a patch
+/// needs (level 1 never has more points than level 0, so fewer input points than K can never
+/// yield K fine points).
 pub fn validate_cloud(
     config: &ModelConfig,
     cap: &Capacity,
@@ -23,6 +24,21 @@ pub fn validate_cloud(
         return Err(Error::NonFiniteCoordinate {
             cloud,
             index: i as u32,
+        });
+    }
+    let limit = config.coordinate_limit();
+    if let Some(i) = points
+        .iter()
+        .position(|p| p.iter().any(|c| c.abs() > limit))
+    {
+        let value = points[i]
+            .iter()
+            .fold(0f32, |m, c| if c.abs() > m.abs() { *c } else { m });
+        return Err(Error::CoordinateOutOfRange {
+            cloud,
+            index: i as u32,
+            value,
+            limit,
         });
     }
     if points.len() as u64 > cap.points as u64 {
@@ -92,6 +108,23 @@ mod tests {
         );
         nan[42][1] = f32::INFINITY;
         assert!(validate_cloud(&cfg, &cap, CloudId::Ref, &nan[..100]).is_err());
+        let limit = cfg.coordinate_limit();
+        let mut far = cloud(100);
+        far[7][2] = -1.5 * limit;
+        assert_eq!(
+            validate_cloud(&cfg, &cap, CloudId::Src, &far[..100]),
+            Err(Error::CoordinateOutOfRange {
+                cloud: CloudId::Src,
+                index: 7,
+                value: -1.5 * limit,
+                limit
+            })
+        );
+        far[7][2] = limit;
+        assert_eq!(
+            validate_cloud(&cfg, &cap, CloudId::Src, &far[..100]),
+            Ok(())
+        );
         let big = cloud(200);
         assert_eq!(
             validate_cloud(&cfg, &cap, CloudId::Ref, &big),

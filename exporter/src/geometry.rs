@@ -47,15 +47,22 @@ pub fn inverse(t: &Matrix4) -> Matrix4 {
 /// step is 2⁻¹⁰ m from 2¹⁴ m on; at UTM northings of 4·10⁶ m it is 0.5 m).
 pub const LOCAL_ORIGIN_BEYOND_M: f64 = 16_384.0;
 
+/// The distance from the origin beyond which a pair for `config` is moved to a local origin:
+/// [`LOCAL_ORIGIN_BEYOND_M`], or the model's own limit where it is nearer
+/// ([`speal_core::ModelConfig::coordinate_limit`], which the engine refuses beyond).
+pub fn local_origin_beyond(config: &speal_core::ModelConfig) -> f64 {
+    LOCAL_ORIGIN_BEYOND_M.min(f64::from(config.coordinate_limit()))
+}
+
 /// The local origin a pair is registered about: `None` when every coordinate of both clouds
-/// lies within ±[`LOCAL_ORIGIN_BEYOND_M`] (the clouds are used as they are), else the
-/// reference's centroid rounded to whole metres (georeferenced clouds: UTM, ECEF).
-pub fn local_origin(reference: &[[f64; 3]], src: &[[f64; 3]]) -> Option<[f64; 3]> {
+/// lies within ±`beyond` (the clouds are used as they are; see [`local_origin_beyond`]), else
+/// the reference's centroid rounded to whole metres (georeferenced clouds: UTM, ECEF).
+pub fn local_origin(reference: &[[f64; 3]], src: &[[f64; 3]], beyond: f64) -> Option<[f64; 3]> {
     let far = reference
         .iter()
         .chain(src)
         .flatten()
-        .any(|c| c.abs() > LOCAL_ORIGIN_BEYOND_M);
+        .any(|c| c.abs() > beyond);
     if !far || reference.is_empty() {
         return None;
     }
@@ -254,17 +261,20 @@ mod tests {
     #[test]
     fn local_origin_only_for_far_coordinates() {
         let near = [[1.0, 2.0, 3.0], [-100.0, 5_000.0, 20.0]];
-        assert_eq!(local_origin(&near, &near), None);
+        assert_eq!(local_origin(&near, &near, LOCAL_ORIGIN_BEYOND_M), None);
         let far = [
             [400_000.2, 4_300_000.6, 50.0],
             [400_010.2, 4_300_010.6, 52.0],
         ];
         assert_eq!(
-            local_origin(&far, &near),
+            local_origin(&far, &near, LOCAL_ORIGIN_BEYOND_M),
             Some([400_005.0, 4_300_006.0, 51.0])
         );
         // A far source alone moves the pair to the reference's centroid too.
-        assert_eq!(local_origin(&near, &far), Some([-50.0, 2_501.0, 12.0]));
+        assert_eq!(
+            local_origin(&near, &far, LOCAL_ORIGIN_BEYOND_M),
+            Some([-50.0, 2_501.0, 12.0])
+        );
     }
 
     #[test]

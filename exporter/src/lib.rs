@@ -3,6 +3,7 @@
 
 pub mod baseline;
 pub mod blob;
+pub mod capacity;
 pub mod cloud;
 pub mod dataset;
 pub mod eval;

@@ -234,18 +234,6 @@ pub fn split_level(inputs: &Npz, level: usize) -> [Vec<Point>; 2] {
     [all[..n_ref].to_vec(), all[n_ref..].to_vec()]
 }
 
-/// Worst error of `got` against `want` in units of max(1, |want|); fails past `tol`.
-pub fn worst(name: &str, got: &[f32], want: &[f32], tol: f32) -> f32 {
-    assert_eq!(got.len(), want.len(), "{name}: length");
-    let mut w = 0.0f32;
-    for (i, (&g, &x)) in got.iter().zip(want).enumerate() {
-        let err = (g - x).abs() / x.abs().max(1.0);
-        assert!(err <= tol, "{name}[{i}]: {g} vs {x} (error {err:.2e})");
-        w = w.max(err);
-    }
-    w
-}
-
 /// The 16 entries of a 4×4 transform, row-major.
 pub fn flat(t: &[[f32; 4]; 4]) -> Vec<f32> {
     t.iter().flatten().copied().collect()

@@ -25,6 +25,8 @@ pub struct Request<'a> {
     pub rre_deg: Option<f64>,
     /// RTE threshold override, metres.
     pub rte_m: Option<f64>,
+    /// Superpoints per cloud above which a pair is refused (`None`: no limit).
+    pub max_superpoints: Option<u32>,
 }
 
 /// A failure: the message on stderr, exit code 1.
@@ -72,7 +74,7 @@ pub fn run(req: &Request<'_>) -> Result<(), Failure> {
     ) {
         bar.set_style(style);
     }
-    let mut engine = Engine::new(model);
+    let mut engine = Engine::new(model).with_max_superpoints(req.max_superpoints);
     let report = run::evaluate(&dataset, &mut engine, &opts, |rows| {
         let ok = rows.iter().filter(|r| r.success).count();
         bar.set_message(format!("RR {:.1} %", 100.0 * ok as f64 / rows.len() as f64));

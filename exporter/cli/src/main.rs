@@ -116,8 +116,9 @@ struct InfoArgs {
 
 #[derive(Args)]
 #[command(
-    after_help = "The workspace is sized for the larger cloud at every pyramid level \
-(Capacity::for_points(max(n_ref, n_src))), a safe choice on a host with ample memory.\n\
+    after_help = "The workspace is fitted to the pair: the pyramid's levels are built first and \
+the workspace holds exactly their sizes. A cloud that forms more superpoints than \
+--max-superpoints is refused before the network runs (data at another scale than the model).\n\
 Clouds: .ply, .pcd, .las, .laz, KITTI .bin, .npy, .xyz, .txt. Exit codes: 0 success, \
 1 failure, 2 usage error, 3 no --model and this build embeds no default model."
 )]
@@ -144,6 +145,10 @@ struct RegisterArgs {
     /// Render the pair before and after alignment, with the correspondences, into a PNG.
     #[arg(long, value_name = "OUT.png")]
     png: Option<PathBuf>,
+    /// Refuse a cloud with more superpoints than this (the model is then probably at another
+    /// scale than the data; time and memory grow with the square of the count); 0: no limit.
+    #[arg(long, value_name = "N", default_value_t = speal_exporter::capacity::DEFAULT_MAX_SUPERPOINTS)]
+    max_superpoints: u32,
 }
 
 #[derive(Args)]
@@ -173,6 +178,10 @@ struct EvalArgs {
     /// Translation error threshold of a success, metres (default: the dataset's).
     #[arg(long, value_name = "M")]
     rte: Option<f64>,
+    /// Refuse a cloud with more superpoints than this (the model is then probably at another
+    /// scale than the data; time and memory grow with the square of the count); 0: no limit.
+    #[arg(long, value_name = "N", default_value_t = speal_exporter::capacity::DEFAULT_MAX_SUPERPOINTS)]
+    max_superpoints: u32,
 }
 
 #[derive(Args)]
@@ -316,6 +325,7 @@ fn run_eval(a: EvalArgs) -> ExitCode {
         limit: a.limit,
         rre_deg: a.rre,
         rte_m: a.rte,
+        max_superpoints: (a.max_superpoints > 0).then_some(a.max_superpoints),
     };
     match eval::run(&req) {
         Ok(()) => ExitCode::SUCCESS,
@@ -347,6 +357,7 @@ fn run_register(a: RegisterArgs) -> ExitCode {
         dump: a.dump.as_deref(),
         gt: a.gt.as_deref(),
         png: a.png.as_deref(),
+        max_superpoints: (a.max_superpoints > 0).then_some(a.max_superpoints),
     };
     match register::run(&req) {
         Ok(()) => ExitCode::SUCCESS,

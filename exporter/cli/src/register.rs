@@ -2,17 +2,15 @@
 //! optionally write a JSON summary, `.npy` dumps of the intermediate results and the error
 //! against a ground-truth transform.
 
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use npyz::WriterBuilder;
 use serde_json::json;
 use speal_core::error::CloudId;
 use speal_core::input::Point;
-use speal_core::{Capacity, Error, Model, Options, RegisterOutput, workspace_bytes};
+use speal_core::{Error, Model, Options, RegisterOutput, workspace_bytes};
 use speal_exporter::blob::AlignedBytes;
+use speal_exporter::capacity;
 use speal_exporter::cloud::{CloudF64, read_cloud_f64};
 use speal_exporter::geometry;
 
@@ -61,6 +59,8 @@ pub struct Request<'a> {
     pub gt: Option<&'a Path>,
     /// PNG picture of the pair before and after alignment.
     pub png: Option<&'a Path>,
+    /// Superpoints per cloud above which the pair is refused (`None`: no limit).
+    pub max_superpoints: Option<u32>,
 }
 
 fn load_cloud(path: &Path) -> Res<CloudF64> {
@@ -78,10 +78,10 @@ fn load_cloud(path: &Path) -> Res<CloudF64> {
     Ok(cloud)
 }
 
-/// The cloud's points relative to `origin` in `f32`. Coordinates that stay beyond
-/// [`geometry::LOCAL_ORIGIN_BEYOND_M`] of the common origin cannot be registered in `f32`:
+/// The cloud's points relative to `origin` in `f32`. Coordinates that stay beyond `beyond`
+/// ([`geometry::local_origin_beyond`]) of the common origin cannot be registered in `f32`:
 /// the error names the cloud and its coordinate range.
-fn local_points(cloud: &CloudF64, origin: [f64; 3], path: &Path) -> Res<Vec<Point>> {
+fn local_points(cloud: &CloudF64, origin: [f64; 3], beyond: f64, path: &Path) -> Res<Vec<Point>> {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for p in &cloud.points {
@@ -91,7 +91,7 @@ fn local_points(cloud: &CloudF64, origin: [f64; 3], path: &Path) -> Res<Vec<Poin
         }
     }
     let reach = lo.iter().chain(&hi).fold(0.0f64, |m, v| m.max(v.abs()));
-    if reach > geometry::LOCAL_ORIGIN_BEYOND_M {
+    if reach > beyond {
         let frame = if origin == [0.0; 3] {
             "the origin".to_owned()
         } else {
@@ -111,7 +111,7 @@ fn local_points(cloud: &CloudF64, origin: [f64; 3], path: &Path) -> Res<Vec<Poin
             hi[1],
             lo[2],
             hi[2],
-            geometry::LOCAL_ORIGIN_BEYOND_M
+            beyond
         ));
     }
     Ok(cloud.to_f32(origin).points)
@@ -139,18 +139,18 @@ pub fn run(req: &Request<'_>) -> Res<()> {
     let ref64 = load_cloud(req.reference)?;
     // Georeferenced clouds are moved to a common local origin in f64 before f32; the
     // transform is composed back into the input frame.
-    let origin = geometry::local_origin(&ref64.points, &src64.points);
+    let beyond = geometry::local_origin_beyond(model.config());
+    let origin = geometry::local_origin(&ref64.points, &src64.points, beyond);
     let o = origin.unwrap_or([0.0; 3]);
-    let src = local_points(&src64, o, req.src)?;
-    let ref_points = local_points(&ref64, o, req.reference)?;
+    let src = local_points(&src64, o, beyond, req.src)?;
+    let ref_points = local_points(&ref64, o, beyond, req.reference)?;
     drop((src64, ref64));
     let load_s = t_load.elapsed().as_secs_f64();
 
     let config = model.config();
-    let mut cap = Capacity::for_points(src.len().max(ref_points.len()) as u32);
-    cap.skeleton = cap.skeleton.max(u32::from(config.skeleton.num_skeleton));
-    cap.validate(config)
-        .map_err(|e| Failure(format!("{mp}: capacity for these clouds: {e}")))?;
+    let cap = capacity::fit(config, &src, &ref_points, req.max_superpoints)
+        .map_err(|e| Failure(cloud_message(&e.to_string(), e.cloud(), req)))?
+        .cap;
     let bytes = workspace_bytes(config, &cap);
     let mut arena = vec![0u64; bytes.div_ceil(8)];
 
@@ -276,18 +276,16 @@ fn picture(
 }
 
 fn engine_message(e: &Error, req: &Request<'_>) -> String {
-    let cloud = match *e {
-        Error::EmptyCloud { cloud }
-        | Error::NonFiniteCoordinate { cloud, .. }
-        | Error::NonFiniteFeature { cloud }
-        | Error::TooFewPoints { cloud, .. } => Some(cloud),
-        _ => None,
-    };
+    cloud_message(&e.to_string(), e.cloud(), req)
+}
+
+/// `message` prefixed with the file of the cloud it is about, or with the whole request.
+fn cloud_message(message: &str, cloud: Option<CloudId>, req: &Request<'_>) -> String {
     match cloud {
-        Some(CloudId::Ref) => format!("{}: {e}", req.reference.display()),
-        Some(CloudId::Src) => format!("{}: {e}", req.src.display()),
+        Some(CloudId::Ref) => format!("{}: {message}", req.reference.display()),
+        Some(CloudId::Src) => format!("{}: {message}", req.src.display()),
         None => format!(
-            "registering {} to {} with {}: {e}",
+            "registering {} to {} with {}: {message}",
             req.src.display(),
             req.reference.display(),
             req.model.name()
@@ -302,16 +300,8 @@ fn write_npy<T: npyz::AutoSerialize + Copy>(
     data: &[T],
 ) -> Res<()> {
     let path: PathBuf = dir.join(format!("{name}.npy"));
-    let err = |e: std::io::Error| Failure(format!("{}: cannot write file: {e}", path.display()));
-    let file = File::create(&path).map_err(err)?;
-    let mut w = npyz::WriteOptions::new()
-        .default_dtype()
-        .shape(shape)
-        .writer(BufWriter::new(file))
-        .begin_nd()
-        .map_err(err)?;
-    w.extend(data.iter().copied()).map_err(err)?;
-    w.finish().map_err(err)
+    speal_exporter::cloud::npy::write_npy(&path, shape, data)
+        .map_err(|e| Failure(format!("{}: cannot write file: {e}", path.display())))
 }
 
 fn write_points(dir: &Path, name: &str, points: &[Point]) -> Res<()> {

@@ -27,7 +27,7 @@ use std::path::{Path, PathBuf};
 
 mod kitti;
 mod las;
-mod npy;
+pub mod npy;
 mod pcd;
 mod ply;
 mod xyz;

@@ -1,10 +1,45 @@
-//! NumPy `.npy` reading through `npyz`: `float32`/`float64` arrays of shape `N×k`, `k ≥ 3`.
+//! NumPy `.npy` through `npyz`: reading `float32`/`float64` arrays of shape `N×k`, `k ≥ 3`;
+//! writing any array ([`npy_bytes`], [`write_npy`]).
 
 use npyz::{DType, NpyFile, NpyHeader, Order, TypeChar};
 
 use super::{CloudError, CloudFormat, Input, PointSink};
 
 const FORMAT: CloudFormat = CloudFormat::Npy;
+
+/// The bytes of a `.npy` file holding `data` (row-major) with `shape`.
+pub fn npy_bytes<T: npyz::AutoSerialize + Copy>(
+    shape: &[u64],
+    data: &[T],
+) -> std::io::Result<Vec<u8>> {
+    use npyz::WriterBuilder;
+    let mut out = Vec::new();
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(&mut out)
+        .begin_nd()?;
+    w.extend(data.iter().copied())?;
+    w.finish()?;
+    Ok(out)
+}
+
+/// Writes `data` with `shape` as a `.npy` file at `path`.
+pub fn write_npy<T: npyz::AutoSerialize + Copy>(
+    path: &std::path::Path,
+    shape: &[u64],
+    data: &[T],
+) -> std::io::Result<()> {
+    std::fs::write(path, npy_bytes(shape, data)?)
+}
+
+/// Writes an N×3 cloud as a `.npy` file (`f32` or `f64`, as the points are).
+pub fn write_points<T: npyz::AutoSerialize + Copy>(
+    path: &std::path::Path,
+    points: &[[T; 3]],
+) -> std::io::Result<()> {
+    write_npy(path, &[points.len() as u64, 3], points.as_flattened())
+}
 
 pub(crate) fn read(input: Input<'_>) -> Result<PointSink, CloudError> {
     let path = input.path;

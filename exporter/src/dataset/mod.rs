@@ -21,8 +21,8 @@ use std::path::{Path, PathBuf};
 
 use speal_core::input::Point;
 
-use crate::cloud::{CloudError, read_cloud};
-use crate::geometry::Matrix4;
+use crate::cloud::{CloudError, CloudF64, read_cloud_f64};
+use crate::geometry::{self, Matrix4};
 pub use manifest::{Manifest, ManifestError, PairEntry, Thresholds};
 pub use voxel::voxel_downsample;
 
@@ -229,17 +229,29 @@ impl Dataset {
     /// Loads pair `i` (panics past [`Dataset::len`], as slice indexing).
     pub fn load(&self, i: usize) -> Result<Pair, DatasetError> {
         let e = &self.pairs[i];
+        let reference = self.cloud(&e.id, &e.ref_path)?;
+        let src = self.cloud(&e.id, &e.src_path)?;
+        // Georeferenced clouds (UTM, ECEF) are moved to a local origin in f64 before f32, with
+        // the ground truth: errors are then measured about the local origin, as `speal
+        // register` reports them.
+        let origin = geometry::local_origin(
+            &reference.points,
+            &src.points,
+            geometry::LOCAL_ORIGIN_BEYOND_M,
+        );
+        let o = origin.unwrap_or([0.0; 3]);
         Ok(Pair {
             id: e.id.clone(),
-            ref_points: self.cloud(&e.id, &e.ref_path)?,
-            src_points: self.cloud(&e.id, &e.src_path)?,
-            transform: e.transform,
+            ref_points: self.local(&e.id, &e.ref_path, &reference, o)?,
+            src_points: self.local(&e.id, &e.src_path, &src, o)?,
+            transform: origin.map_or(e.transform, |o| geometry::to_local(&e.transform, o)),
         })
     }
 
-    fn cloud(&self, id: &str, rel: &str) -> Result<Vec<Point>, DatasetError> {
+    /// A cloud of the pair `id`, in f64, checked.
+    fn cloud(&self, id: &str, rel: &str) -> Result<CloudF64, DatasetError> {
         let path = self.root.join(rel);
-        let cloud = read_cloud(&path).map_err(|source| DatasetError::Cloud {
+        let cloud = read_cloud_f64(&path).map_err(|source| DatasetError::Cloud {
             id: id.into(),
             source,
         })?;
@@ -257,9 +269,41 @@ impl Dataset {
         if cloud.points.is_empty() {
             return Err(bad("the cloud has no points".into()));
         }
+        Ok(cloud)
+    }
+
+    /// `cloud` in f32 about `origin` (voxel-downsampled for raw KITTI scans); a cloud that
+    /// stays beyond [`geometry::LOCAL_ORIGIN_BEYOND_M`] of it is refused with its reach.
+    fn local(
+        &self,
+        id: &str,
+        rel: &str,
+        cloud: &CloudF64,
+        origin: [f64; 3],
+    ) -> Result<Vec<Point>, DatasetError> {
+        let reach = cloud
+            .points
+            .iter()
+            .flat_map(|p| (0..3).map(move |k| (p[k] - origin[k]).abs()))
+            .fold(0f64, f64::max);
+        if reach > geometry::LOCAL_ORIGIN_BEYOND_M {
+            return Err(DatasetError::BadCloud {
+                id: id.into(),
+                path: self.root.join(rel),
+                reason: format!(
+                    "coordinates reach {reach:.3e} m from the pair's local origin ({:.0}, {:.0}, \
+                     {:.0}): both clouds must lie within {} m of each other, in metres",
+                    origin[0],
+                    origin[1],
+                    origin[2],
+                    geometry::LOCAL_ORIGIN_BEYOND_M
+                ),
+            });
+        }
+        let points = cloud.to_f32(origin).points;
         Ok(match self.source {
-            Source::Kitti { voxel, .. } => voxel_downsample(&cloud.points, voxel),
-            _ => cloud.points,
+            Source::Kitti { voxel, .. } => voxel_downsample(&points, voxel),
+            _ => points,
         })
     }
 }
@@ -278,4 +322,76 @@ pub(crate) fn shared_data(rel: &str) -> PathBuf {
         path.display()
     );
     path
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::apply;
+
+    fn write_f64(path: &Path, points: &[[f64; 3]]) {
+        crate::cloud::npy::write_points(path, points).unwrap();
+    }
+
+    /// A pair translated to UTM-like coordinates loads as the same pair about a local origin:
+    /// the points in f32 within millimetres of the reference's centroid, and the ground truth
+    /// moved with them, so that it still maps src onto ref.
+    #[test]
+    fn georeferenced_pairs_load_about_a_local_origin() {
+        let dir = tempfile::tempdir().unwrap();
+        let far = [4.0e5, 4.3e6, 50.0];
+        let (c, s) = (0.8f64.cos(), 0.8f64.sin());
+        // src → ref: a rotation about z by 0.8 rad and a shift, about the far origin.
+        let local_gt = [
+            [c, -s, 0.0, 3.0],
+            [s, c, 0.0, -2.0],
+            [0.0, 0.0, 1.0, 0.5],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let gt = geometry::from_local(&local_gt, far);
+        let src: Vec<[f64; 3]> = (0..300)
+            .map(|i| {
+                let t = f64::from(i);
+                [
+                    far[0] + (t * 0.37).sin() * 20.0,
+                    far[1] + (t * 0.11).cos() * 30.0,
+                    far[2] + t * 0.01,
+                ]
+            })
+            .collect();
+        let reference: Vec<[f64; 3]> = src.iter().map(|p| apply(&gt, *p)).collect();
+        write_f64(&dir.path().join("ref.npy"), &reference);
+        write_f64(&dir.path().join("src.npy"), &src);
+        let mut m = Manifest::new(Some("kitti"), Thresholds::default());
+        m.pairs.push(PairEntry {
+            id: "far".into(),
+            ref_path: "ref.npy".into(),
+            src_path: "src.npy".into(),
+            transform: gt,
+            extra: Default::default(),
+        });
+        m.write(dir.path()).unwrap();
+        let pair = Dataset::open(dir.path()).unwrap().load(0).unwrap();
+        assert!(pair.ref_points.iter().flatten().all(|x| x.abs() < 100.0));
+        let mut worst = 0f64;
+        for (r, s) in pair.ref_points.iter().zip(&pair.src_points) {
+            let m = apply(&pair.transform, s.map(f64::from));
+            let d = (0..3)
+                .map(|k| (m[k] - f64::from(r[k])).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            worst = worst.max(d);
+        }
+        assert!(worst < 1e-4, "the local ground truth misses by {worst} m");
+        // Near the origin nothing moves.
+        let near: Vec<[f64; 3]> = src
+            .iter()
+            .map(|p| [p[0] - far[0], p[1] - far[1], p[2]])
+            .collect();
+        write_f64(&dir.path().join("src.npy"), &near);
+        write_f64(&dir.path().join("ref.npy"), &near);
+        let pair = Dataset::open(dir.path()).unwrap().load(0).unwrap();
+        assert_eq!(pair.transform, gt);
+        assert_eq!(pair.src_points[5], near[5].map(|x| x as f32));
+    }
 }

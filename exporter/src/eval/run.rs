@@ -15,7 +15,7 @@
 use std::time::Instant;
 
 use speal_core::input::Point;
-use speal_core::{Capacity, Model, Options, workspace_bytes};
+use speal_core::{Model, Options, workspace_bytes};
 
 use super::report::{PairReport, Report};
 use crate::dataset::{Dataset, Thresholds};
@@ -38,23 +38,33 @@ pub trait Registrar {
     fn register(&mut self, src: &[Point], ref_points: &[Point]) -> Result<Registered, String>;
 }
 
-/// The core engine behind [`Registrar`]: the workspace is sized for the larger cloud at every
-/// level of each pair (as `speal register`), in one arena that grows when a pair needs more.
+/// The core engine behind [`Registrar`]: the workspace is fitted to each pair
+/// ([`crate::capacity::fit`], as `speal register`), in one arena that grows when a pair needs
+/// more.
 #[derive(Debug)]
 pub struct Engine<'m> {
     model: Model<'m>,
     arena: Vec<u64>,
     options: Options,
+    max_superpoints: Option<u32>,
 }
 
 impl<'m> Engine<'m> {
-    /// The engine on an opened model.
+    /// The engine on an opened model, refusing pairs beyond
+    /// [`crate::capacity::DEFAULT_MAX_SUPERPOINTS`].
     pub fn new(model: Model<'m>) -> Self {
         Engine {
             model,
             arena: Vec::new(),
             options: Options::default(),
+            max_superpoints: Some(crate::capacity::DEFAULT_MAX_SUPERPOINTS),
         }
+    }
+
+    /// The same engine with another superpoint limit (`None`: none).
+    pub fn with_max_superpoints(mut self, limit: Option<u32>) -> Self {
+        self.max_superpoints = limit;
+        self
     }
 
     /// The model.
@@ -68,20 +78,12 @@ impl<'m> Engine<'m> {
     }
 }
 
-/// The capacity `speal register` and `speal eval` use for a pair: the larger cloud at every
-/// level, and at least the model's skeleton.
-pub fn pair_capacity(config: &speal_core::ModelConfig, n_src: usize, n_ref: usize) -> Capacity {
-    let mut cap = Capacity::for_points(n_src.max(n_ref).max(1) as u32);
-    cap.skeleton = cap.skeleton.max(u32::from(config.skeleton.num_skeleton));
-    cap
-}
-
 impl Registrar for Engine<'_> {
     fn register(&mut self, src: &[Point], ref_points: &[Point]) -> Result<Registered, String> {
         let config = self.model.config();
-        let cap = pair_capacity(config, src.len(), ref_points.len());
-        cap.validate(config)
-            .map_err(|e| format!("capacity for these clouds: {e}"))?;
+        let cap = crate::capacity::fit(config, src, ref_points, self.max_superpoints)
+            .map_err(|e| format!("engine: {e}"))?
+            .cap;
         let words = workspace_bytes(config, &cap).div_ceil(8);
         if self.arena.len() < words {
             self.arena.resize(words, 0);
@@ -238,17 +240,7 @@ mod tests {
     }
 
     fn write_npy(path: &std::path::Path, pts: &[Point]) {
-        use npyz::WriterBuilder;
-        let mut buf = Vec::new();
-        let mut w = npyz::WriteOptions::new()
-            .default_dtype()
-            .shape(&[pts.len() as u64, 3])
-            .writer(&mut buf)
-            .begin_nd()
-            .unwrap();
-        w.extend(pts.iter().flatten().copied()).unwrap();
-        w.finish().unwrap();
-        std::fs::write(path, buf).unwrap();
+        crate::cloud::npy::write_points(path, pts).unwrap();
     }
 
     #[test]

@@ -379,18 +379,7 @@ fn forest_pair(rng: &mut ChaCha8Rng, seed: u64) -> Pair {
 
 /// The bytes of a float32 N×3 `.npy` file.
 pub fn npy_bytes(points: &[[f32; 3]]) -> std::io::Result<Vec<u8>> {
-    use npyz::WriterBuilder;
-    let mut out = Vec::new();
-    {
-        let mut w = npyz::WriteOptions::new()
-            .default_dtype()
-            .shape(&[points.len() as u64, 3])
-            .writer(&mut out)
-            .begin_nd()?;
-        w.extend(points.iter().flatten().copied())?;
-        w.finish()?;
-    }
-    Ok(out)
+    crate::cloud::npy::npy_bytes(&[points.len() as u64, 3], points.as_flattened())
 }
 
 /// Generates `opts` into `dir` (`manifest.json` and `clouds/`), calling `progress` after

@@ -11,16 +11,11 @@ use speal_exporter::blob::{AlignedBytes, blob_from_fn};
 use speal_exporter::import::read_safetensors;
 use speal_host_tests::golden::{Golden, GoldenPyramid};
 use speal_host_tests::golden_config;
+use speal_testkit::{Tol, assert_close};
 
+/// The worst error of `got` against `want` at 1e-4 ([`Tol::scaled`]); fails past it.
 fn close(name: &str, got: &[f32], want: &[f32]) -> f32 {
-    assert_eq!(got.len(), want.len(), "{name}: length");
-    let mut worst = 0.0f32;
-    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
-        let err = (g - w).abs() / w.abs().max(1.0);
-        assert!(err <= 1e-4, "{name}[{i}]: {g} vs {w}");
-        worst = worst.max(err);
-    }
-    worst
+    assert_close(name, got, want, Tol::scaled(1e-4)) as f32
 }
 
 fn run(case: &str, dtype: DType) {

@@ -10,6 +10,7 @@ use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Model, ModelConfig, backbone, pyramid};
 use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::{StateDict, TensorData};
+use speal_testkit::{Tol, check};
 use speal_trainer::reference::burn::tensor::Tensor;
 use speal_trainer::reference::{Backbone, PyramidTensors, plain_device};
 
@@ -98,7 +99,8 @@ proptest! {
     ) {
         let groups = [1u16, init / 2][gsel];
         let config = config(stages, init, groups, &limits);
-        prop_assume!(config.validate().is_ok());
+        // Every layout drawn is valid (groups 1 or init/2 divide the GroupNorm width).
+        prop_assert_eq!(config.validate(), Ok(()));
         let mut rng = SplitMix64(seed);
         let r = cloud(&mut rng, n_ref, 2.0);
         let s = cloud(&mut rng, n_src, 2.0);
@@ -109,10 +111,15 @@ proptest! {
         let mut carver = Carver::new(bytes).unwrap();
         let pyr = match pyramid::build::build(&config, &cap, &mut carver, &r, &s) {
             Ok(p) => p,
-            Err(e) => {
-                // Too coarse a cloud for this layout: not what this property is about.
+            // Too coarse a cloud for this layout (too few points at a level): not what this
+            // property is about. Any other error fails the case.
+            Err(e @ speal_core::Error::TooFewPoints { .. }) => {
                 let reason = e.to_string();
                 prop_assume!(false, "{}", reason);
+                unreachable!()
+            }
+            Err(e) => {
+                prop_assert!(false, "pyramid: {}", e);
                 unreachable!()
             }
         };
@@ -130,10 +137,7 @@ proptest! {
         let ones = Tensor::<2>::ones([n0, config.backbone.input_dim as usize], &device);
         let out = reference.forward(ones, &pt);
         for (name, got, want) in [("fine", core.feats_f, to_vec(out.fine)), ("coarse", core.feats_c, to_vec(out.coarse))] {
-            prop_assert_eq!(got.len(), want.len());
-            for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
-                prop_assert!((g - w).abs() <= 1e-4 * w.abs().max(1.0), "{} [{}]: core {} reference {}", name, i, g, w);
-            }
+            check(name, got, &want, Tol::scaled(1e-4))?;
         }
     }
 }

@@ -4,13 +4,14 @@
 use speal_exporter::import::read_safetensors;
 use speal_host_tests::golden::{Array, Golden, GoldenPyramid};
 use speal_host_tests::golden_config;
+use speal_testkit::{Mismatch, Tol};
 use speal_trainer::reference::burn::tensor::Tensor;
 use speal_trainer::reference::{Backbone, PyramidTensors, plain_device};
 
 /// Element-wise tolerance: |a − b| ≤ TOL · max(1, |b|).
 const TOL: f32 = 1e-4;
 
-/// Largest absolute and largest scaled error of `got` against the golden `want` (its rows).
+/// Worst scaled error of `got` against the golden `want` (its rows); ∞ past `TOL`.
 fn compare(name: &str, got: &Tensor<2>, want: &Array) -> f32 {
     let rows = want.shape[0];
     let [n, c] = got.dims();
@@ -21,17 +22,25 @@ fn compare(name: &str, got: &Tensor<2>, want: &Array) -> f32 {
         .slice([0..rows, 0..c])
         .try_into_vec_as::<f32>()
         .unwrap();
-    let (mut abs, mut scaled) = (0f32, 0f32);
-    for (i, (&a, &b)) in got.iter().zip(want.f32()).enumerate() {
-        let e = (a - b).abs();
-        if e > TOL * b.abs().max(1.0) && scaled <= TOL {
-            println!("  {name}[{}, {}]: {a} vs golden {b}", i / c, i % c);
+    report(
+        name,
+        &format!("{rows}×{c}"),
+        speal_testkit::check(name, &got, want.f32(), Tol::scaled(TOL.into())),
+    )
+}
+
+/// Prints one comparison; its worst scaled error, ∞ where it failed.
+fn report(name: &str, shape: &str, result: Result<f64, Box<Mismatch>>) -> f32 {
+    match result {
+        Ok(w) => {
+            println!("  {name:<12} {shape:>12} worst scaled error {w:.3e}");
+            w as f32
         }
-        abs = abs.max(e);
-        scaled = scaled.max(e / b.abs().max(1.0));
+        Err(m) => {
+            println!("  {m}");
+            f32::INFINITY
+        }
     }
-    println!("  {name:<12} {rows:>6}×{c:<4} max |err| {abs:.3e}, scaled {scaled:.3e}");
-    scaled
 }
 
 fn check(case: &str) {

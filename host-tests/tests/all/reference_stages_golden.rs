@@ -17,9 +17,10 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use speal_core::transformer::geometry::{expanded_sq_distance, sq_norms};
 use speal_exporter::import::read_safetensors;
-use speal_host_tests::golden::{self, Golden, flat, points, split_level};
+use speal_host_tests::golden::{Golden, flat, points, split_level};
 use speal_host_tests::golden_config;
 use speal_host_tests::kabsch::{determined, rms};
+use speal_testkit::{Tol, assert_close};
 use speal_trainer::reference::burn::tensor::{Tensor, TensorData};
 use speal_trainer::reference::matching::{partition, superpoint_matching};
 use speal_trainer::reference::registration::{self, FineCloud, Transform};
@@ -27,9 +28,9 @@ use speal_trainer::reference::{Reference, plain_device};
 
 const TOL: f32 = 1e-4;
 
-/// [`golden::worst`] at `TOL`.
+/// The worst error of `got` against `want` at `TOL` ([`Tol::scaled`]); fails past it.
 fn worst(name: &str, got: &[f32], want: &[f32]) -> f32 {
-    golden::worst(name, got, want, TOL)
+    assert_close(name, got, want, Tol::scaled(TOL.into())) as f32
 }
 const CASES: [&str; 2] = ["geotransformer_kitti_small", "geotransformer_3dmatch_small"];
 

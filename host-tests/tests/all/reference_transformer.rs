@@ -10,6 +10,7 @@ use speal_exporter::blob::SplitMix64;
 use speal_exporter::import::read_safetensors;
 use speal_host_tests::golden::{Array, Golden};
 use speal_host_tests::{golden_config, random_state};
+use speal_testkit::Tol;
 use speal_trainer::reference::burn::module::{Module, ModuleVisitor, Param};
 use speal_trainer::reference::burn::tensor::{Device, Tensor, TensorData as Data};
 use speal_trainer::reference::{
@@ -23,34 +24,21 @@ fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
     t.clone().try_into_vec_as::<f32>().unwrap()
 }
 
-/// Largest scaled error of `got` against the golden `want` (same element count).
+/// Worst scaled error of `got` against the golden `want`; ∞ past `TOL`.
 fn compare(name: &str, got: &[f32], want: &Array) -> f32 {
     assert_eq!(got.len(), want.f32().len(), "{name}: element count");
-    let c = *want.shape.last().unwrap();
-    let (mut abs, mut scaled) = (0f32, 0f32);
-    for (i, (&a, &b)) in got.iter().zip(want.f32()).enumerate() {
-        let e = (a - b).abs();
-        let within = e <= TOL * b.abs().max(1.0);
-        if !within && scaled <= TOL {
-            println!("  {name}[{}, {}]: {a} vs golden {b}", i / c, i % c);
+    match speal_testkit::check(name, got, want.f32(), Tol::scaled(TOL.into())) {
+        Ok(w) => {
+            println!(
+                "  {name:<26} {:>12?} worst scaled error {w:.3e}",
+                want.shape
+            );
+            w as f32
         }
-        // `f32::max` drops NaN; a NaN output must fail.
-        let rel = if e.is_nan() {
+        Err(m) => {
+            println!("  {m}");
             f32::INFINITY
-        } else {
-            e / b.abs().max(1.0)
-        };
-        abs = abs.max(e);
-        scaled = scaled.max(rel);
-    }
-    println!(
-        "  {name:<26} {:>12?} max |err| {abs:.3e}, scaled {scaled:.3e}",
-        want.shape
-    );
-    if scaled.is_nan() {
-        f32::INFINITY
-    } else {
-        scaled
+        }
     }
 }
 

@@ -1,11 +1,13 @@
 //! End to end: `speal_core::register` from raw clouds.
 //!
 //! * Golden: the official node correspondences are recovered as a set (nodes matched by
-//!   coordinates, since grid subsampling orders voxels differently), ≥ 95 %.
+//!   coordinates, since grid subsampling orders voxels differently), ≥ 95 %, and the official
+//!   `estimated_transform` (see the test for how a tie upstream is told apart).
 //! * Translated copy: a real 3DMatch fragment against itself shifted by a multiple of the
 //!   coarsest voxel size, random weights (the official initialisation of the 3DMatch golden
 //!   case), with the skeleton branch off and on: the transform recovers the shift within 5 mm
-//!   and 0.2°.
+//!   and 0.2°, and with skeletons CDS contributes skeletal correspondences that the shift
+//!   maps onto each other.
 
 use speal_core::input::Point;
 use speal_core::tensor::DType;
@@ -15,6 +17,10 @@ use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::read_safetensors;
 use speal_host_tests::golden::Golden;
 use speal_host_tests::{golden_blob, golden_config, shared_dir};
+use speal_testkit::{Tol, check};
+
+/// Element-wise tolerance of continuous results, as every reference test of the suite.
+const TOL: f64 = 1e-4;
 
 fn points(flat: &[f32]) -> Vec<Point> {
     flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
@@ -92,6 +98,59 @@ fn golden_node_correspondences_from_raw_input() {
             "{case}: only {agree}/{} node correspondences agree",
             want.len()
         );
+        // The transform, compared by what it does: the images of the source points. Where the
+        // dense correspondences are the official ones (same count), within `TOL`·max(1, |x|);
+        // where a tie upstream changed them (the raw pyramid's neighbour rows at exact ties,
+        // see `pyramid_golden`), the official estimate must be exactly as good on the engine's
+        // own correspondences (LGR's criterion, facts §5.5: inliers within the acceptance
+        // radius) — the two estimates part at a tie of that criterion, nothing else.
+        let official = g.npz("fine");
+        let t_want = official.get("estimated_transform").f32();
+        let t_got: Vec<f32> = out.transform.iter().flatten().copied().collect();
+        let image = |t: &[f32], p: &Point| -> [f64; 3] {
+            std::array::from_fn(|a| {
+                (0..3)
+                    .map(|c| f64::from(t[a * 4 + c]) * f64::from(p[c]))
+                    .sum::<f64>()
+                    + f64::from(t[a * 4 + 3])
+            })
+        };
+        let images = |t: &[f32]| -> Vec<f64> { s.iter().flat_map(|p| image(t, p)).collect() };
+        let radius = f64::from(config.registration.acceptance_radius);
+        let c = &out.correspondences;
+        let inliers = |t: &[f32]| {
+            c.ref_points
+                .iter()
+                .zip(c.src_points)
+                .filter(|(x, y)| {
+                    let m = image(t, y);
+                    (0..3)
+                        .map(|a| (f64::from(x[a]) - m[a]).powi(2))
+                        .sum::<f64>()
+                        < radius * radius
+                })
+                .count()
+        };
+        let (mine, theirs) = (inliers(&t_got), inliers(t_want));
+        let official_count = official.get("corr_scores").f32().len();
+        let same = check("images", &images(&t_got), &images(t_want), Tol::scaled(TOL));
+        println!(
+            "{case}: {} dense correspondences (official {official_count}); transform images {}; \
+             inliers on the engine's correspondences: engine {mine}, official estimate {theirs}",
+            c.scores.len(),
+            match &same {
+                Ok(w) => format!("within {w:.1e}"),
+                Err(m) => m.to_string(),
+            }
+        );
+        if c.scores.len() == official_count {
+            assert!(same.is_ok(), "{case}: {}", same.unwrap_err());
+        } else {
+            assert_eq!(
+                mine, theirs,
+                "{case}: the estimates differ beyond a tie of the inlier count"
+            );
+        }
     }
 }
 
@@ -139,6 +198,40 @@ fn translated_copy(config: ModelConfig, name: &str) {
     );
     assert!(rte < 5e-3, "{name}: translation error {rte} m");
     assert!(rre < 0.2, "{name}: rotation error {rre}°");
+    // With a skeleton branch, CDS (spec §4) must contribute skeletal correspondences, and each
+    // must pair skeleton points that the shift maps onto each other (within the model's
+    // acceptance radius: the skeletons of a shifted copy are the shifted skeletons).
+    let c = &out.coarse;
+    if config.has_skeleton() {
+        let [sr, ss] = [&out.clouds[0], &out.clouds[1]].map(|cl| cl.skeleton.expect("skeleton"));
+        assert!(
+            c.len() > c.num_superpoint,
+            "{name}: no skeletal correspondence"
+        );
+        let radius = config.registration.acceptance_radius;
+        for p in c.num_superpoint..c.len() {
+            let (a, b) = (
+                sr.points[c.ref_index[p] as usize],
+                ss.points[c.src_index[p] as usize],
+            );
+            let d = (0..3)
+                .map(|k| (a[k] - (b[k] + shift[k])).powi(2))
+                .sum::<f32>()
+                .sqrt();
+            assert!(
+                d < radius,
+                "{name}: skeletal correspondence {p} ({} ↔ {}) is {d} m off",
+                c.ref_index[p],
+                c.src_index[p]
+            );
+        }
+    } else {
+        assert_eq!(
+            c.len(),
+            c.num_superpoint,
+            "{name}: skeletal entries without a skeleton"
+        );
+    }
 }
 
 #[test]

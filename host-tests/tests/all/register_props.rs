@@ -22,7 +22,8 @@
 //!   skeletons or features part beyond `TOL` (the backbone's rounding amplified by a peaked
 //!   SEM softmax, by the self-distance of a token, which is cancellation noise, facts §8 item
 //!   22, and by six attention layers) the transformer runs again on the engine's inputs, bit
-//!   for bit, and must agree;
+//!   for bit, and must agree; each fallback (backbone or transformer inputs) is counted, and
+//!   the test fails when either is taken in more than about a quarter of the cases;
 //! * discrete steps are compared by outcome: partitions exactly, node and skeletal
 //!   correspondences as sets, every entry's patches and score against the reference's
 //!   functions of it, the accepted skeletal pairs in order (spectral denoising also fed the
@@ -44,6 +45,7 @@
 //! runs longer.
 
 use std::collections::BTreeSet;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use proptest::prelude::*;
 use speal_core::input::Point;
@@ -57,6 +59,7 @@ use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::StateDict;
 use speal_host_tests::kabsch::{determined, rotation_sensitivity};
 use speal_host_tests::random_state;
+use speal_testkit::Tol;
 use speal_trainer::reference::burn::tensor::{Tensor, TensorData};
 use speal_trainer::reference::matching as ref_matching;
 use speal_trainer::reference::registration::{self as ref_registration, FineCloud};
@@ -72,12 +75,33 @@ const TOL: f32 = 1e-4;
 const MARGIN: f32 = TOL;
 
 /// Cases rejected so far (printed with each summary).
-static REJECTED: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+static REJECTED: AtomicUsize = AtomicUsize::new(0);
+/// Cases compared past the engine's run so far.
+static COMPARED: AtomicUsize = AtomicUsize::new(0);
+/// Cases whose later stages ran on the engine's backbone outputs, and cases whose
+/// transformer ran on the engine's inputs (each counted and bounded: a fallback taken in more
+/// than a quarter of the cases hides a defect, not rounding).
+static FALLBACKS: [AtomicUsize; 2] = [AtomicUsize::new(0), AtomicUsize::new(0)];
+
+/// Counts a fallback of kind `k` (0 backbone, 1 transformer) and fails the case once such
+/// fallbacks exceed `2 + compared / 4`.
+fn fallback(k: usize, what: &str) -> Result<(), TestCaseError> {
+    let taken = FALLBACKS[k].fetch_add(1, Ordering::Relaxed) + 1;
+    let compared = COMPARED.load(Ordering::Relaxed);
+    prop_assert!(
+        taken <= 2 + compared / 4,
+        "{} of {} cases fell back to {}: beyond rounding",
+        taken,
+        compared,
+        what
+    );
+    Ok(())
+}
 
 /// Rejects the case at a near-tie of a discrete step, counting and printing the reason.
 macro_rules! reject {
     ($($arg:tt)*) => {{
-        REJECTED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        REJECTED.fetch_add(1, Ordering::Relaxed);
         println!("rejected: {}", format!($($arg)*));
         prop_assume!(false, $($arg)*);
     }};
@@ -391,44 +415,15 @@ fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
     t.clone().try_into_vec_as::<f32>().unwrap()
 }
 
-/// Worst scaled error; fails past `TOL`.
+/// Worst scaled error ([`Tol::scaled`]); fails past `TOL`.
 fn close(name: &str, got: &[f32], want: &[f32]) -> Result<f32, TestCaseError> {
-    prop_assert_eq!(got.len(), want.len(), "{}: length", name);
-    let mut worst = 0f32;
-    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
-        let e = (g - w).abs() / w.abs().max(1.0);
-        prop_assert!(
-            e <= TOL,
-            "{}[{}]: core {} vs reference {} ({:.2e})",
-            name,
-            i,
-            g,
-            w,
-            e
-        );
-        worst = worst.max(e);
-    }
-    Ok(worst)
+    Ok(speal_testkit::check(name, got, want, Tol::scaled(TOL.into()))? as f32)
 }
 
-/// Worst relative error |a − b| / |b| (scores far below 1); fails past `TOL`.
+/// Worst relative error |a − b| / max(|a|, |b|) ([`Tol::relative`]: scores far below 1);
+/// fails past `TOL`.
 fn close_relative(name: &str, got: &[f32], want: &[f32]) -> Result<f32, TestCaseError> {
-    prop_assert_eq!(got.len(), want.len(), "{}: length", name);
-    let mut worst = 0f32;
-    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
-        let e = (g - w).abs() / w.abs().max(f32::MIN_POSITIVE);
-        prop_assert!(
-            e <= TOL,
-            "{}[{}]: core {} vs reference {} ({:.2e})",
-            name,
-            i,
-            g,
-            w,
-            e
-        );
-        worst = worst.max(e);
-    }
-    Ok(worst)
+    Ok(speal_testkit::check(name, got, want, Tol::relative(TOL.into()))? as f32)
 }
 
 fn flat(t: &Transform) -> Vec<f32> {
@@ -445,42 +440,28 @@ fn close_transform(
     want: &Transform,
     y: &[Point],
 ) -> Result<f32, TestCaseError> {
-    let mut worst = 0f32;
-    for a in 0..3 {
-        for b in 0..3 {
-            let e = (got[a][b] - want[a][b]).abs();
-            prop_assert!(
-                e <= TOL,
-                "{}: R[{}][{}] core {} vs reference {}",
-                name,
-                a,
-                b,
-                got[a][b],
-                want[a][b]
-            );
-            worst = worst.max(e);
-        }
-    }
-    let apply = |t: &Transform, q: &Point, a: usize| -> f64 {
-        (0..3).map(|c| t[a][c] as f64 * q[c] as f64).sum::<f64>() + t[a][3] as f64
+    let rotation =
+        |t: &Transform| -> Vec<f32> { t[..3].iter().flat_map(|r| r[..3].to_vec()).collect() };
+    let tol = Tol::scaled(TOL.into());
+    let mut worst =
+        speal_testkit::check(&format!("{name}: R"), &rotation(got), &rotation(want), tol)?;
+    let images = |t: &Transform| -> Vec<f64> {
+        y.iter()
+            .flat_map(|q| {
+                (0..3).map(move |a| {
+                    (0..3).map(|c| t[a][c] as f64 * q[c] as f64).sum::<f64>() + t[a][3] as f64
+                })
+            })
+            .collect()
     };
-    for (i, q) in y.iter().enumerate() {
-        for a in 0..3 {
-            let (g, w) = (apply(got, q, a), apply(want, q, a));
-            let e = ((g - w).abs() / w.abs().max(1.0)) as f32;
-            prop_assert!(
-                e <= TOL,
-                "{}: image of point {} core {} vs reference {} ({:.2e})",
-                name,
-                i,
-                g,
-                w,
-                e
-            );
-            worst = worst.max(e);
-        }
-    }
-    Ok(worst)
+    let e = speal_testkit::check(
+        &format!("{name}: images R y + t"),
+        &images(got),
+        &images(want),
+        tol,
+    )?;
+    worst = worst.max(e);
+    Ok(worst as f32)
 }
 
 /// Relative gap between ranks `at − 1` and `at` (0-based) of `matrix` sorted descending: the
@@ -666,6 +647,7 @@ fn check(
         }
         Err(e) => return Err(TestCaseError::fail(format!("core: {e}"))),
     };
+    COMPARED.fetch_add(1, Ordering::Relaxed);
     let detail = core_detail(config, &model, &cap, &core);
     prop_assert_eq!(
         &detail.hybrid,
@@ -736,6 +718,7 @@ fn check(
     let bb: [BackboneCloud; 2] = if backbone_note.is_empty() {
         own_bb
     } else {
+        fallback(0, "the engine's backbone outputs")?;
         let fc = config.backbone.output_dim as usize;
         std::array::from_fn(|c| {
             let cloud = &core.clouds[c];
@@ -817,6 +800,7 @@ fn check(
             (own_out, "own SEM")
         }
         Err(_) => {
+            fallback(1, "the engine's transformer inputs")?;
             let own_sides = [&own.ref_, &own.src];
             let inputs: Vec<(Vec<Point>, Tensor<2>, usize)> = (0..2)
                 .map(|c| {
@@ -858,7 +842,6 @@ fn check(
             let out = reference.finish(&bb, &coarse).unwrap();
             for (c, side) in ["ref", "src"].iter().enumerate() {
                 let mine = &out.clouds[c];
-                prop_assert_eq!(&mine.skeleton_points, &core.clouds[c].skeleton);
                 let e1 = close(&format!("{side} H"), &core.clouds[c].feats_c, &mine.feats_c)?;
                 let e2 = close(
                     &format!("{side} H_s"),
@@ -1400,10 +1383,13 @@ fn check(
         format!("; matching near-ties: {}", divergences.join(", "))
     };
     Ok(format!(
-        "{} rejected so far; transformer on {chain}; max |C| {cmax:.1}, P {pairs}, {} skeleton entries, {} correspondences, {} hypotheses, {} inliers, hybrid \
+        "{} rejected, fallbacks backbone {} transformer {} of {} so far; transformer on {chain}; max |C| {cmax:.1}, P {pairs}, {} skeleton entries, {} correspondences, {} hypotheses, {} inliers, hybrid \
          order {} (own end to end: {own_e2e}); worst: backbone fine {:.1e}, coarse {:.1e}, feats {:.1e}, skeleton {:.1e}, coarse scores {:.1e} (relative), Q \
          {:.1e}, corr scores {:.1e}, transforms: local {:.1e}, refinements {:.1e}, estimate {:.1e}",
-        REJECTED.load(std::sync::atomic::Ordering::Relaxed),
+        REJECTED.load(Ordering::Relaxed),
+        FALLBACKS[0].load(Ordering::Relaxed),
+        FALLBACKS[1].load(Ordering::Relaxed),
+        COMPARED.load(Ordering::Relaxed),
         pairs - ch.num_superpoint,
         reg.corr_scores.len(),
         reg.hypotheses.len(),

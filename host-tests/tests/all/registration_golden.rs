@@ -14,14 +14,15 @@ use speal_core::registration::{
 use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Error, Model};
 use speal_exporter::blob::AlignedBytes;
-use speal_host_tests::golden::{self, Golden, Npz, flat};
+use speal_host_tests::golden::{Golden, Npz, flat};
 use speal_host_tests::{golden_blob, golden_config};
+use speal_testkit::{Tol, assert_close};
 
 const TOL: f32 = 1e-4;
 
-/// [`golden::worst`] at `TOL`.
+/// The worst error of `got` against `want` at `TOL` ([`Tol::scaled`]); fails past it.
 fn worst(name: &str, got: &[f32], want: &[f32]) -> f32 {
-    golden::worst(name, got, want, TOL)
+    assert_close(name, got, want, Tol::scaled(TOL.into())) as f32
 }
 
 /// Weighted RMS residual sqrt(Σ w̄ ‖x − T y‖² / Σ w̄) in f64, w̄ = w / (Σw + 1e-5).

@@ -14,6 +14,7 @@ use speal_core::registration::{FineCloud, Observed, PatchPairs, Registration, pl
 use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Error, ModelConfig};
 use speal_exporter::blob::SplitMix64;
+use speal_testkit::{Tol, check};
 
 /// Element-wise tolerance of the registration outputs, |a − b| ≤ TOL·max(1, |b|).
 const TOL: f32 = 1e-4;
@@ -164,13 +165,10 @@ proptest! {
         let fast = solve(&p, SinkhornMode::Fast, 100);
         prop_assert!(matches!(fast.path, OtPath::Exp { .. }), "{:?}", fast.path);
         for i in (0..n).filter(|&i| slot_ok(&p.ref_valid, i)) {
-            for j in (0..n).filter(|&j| slot_ok(&p.src_valid, j)) {
-                let (a, b) = (fast.q[i * n + j], slow.q[i * n + j]);
-                prop_assert!(
-                    (a - b).abs() <= OT_TOL * b.abs().max(1.0),
-                    "Q({i}, {j}): fast {a} vs log {b}"
-                );
-            }
+            let valid: Vec<usize> = (0..n).filter(|&j| slot_ok(&p.src_valid, j)).collect();
+            let fast_row: Vec<f32> = valid.iter().map(|&j| fast.q[i * n + j]).collect();
+            let slow_row: Vec<f32> = valid.iter().map(|&j| slow.q[i * n + j]).collect();
+            check(&format!("Q({i}, valid columns)"), &fast_row, &slow_row, Tol::scaled(OT_TOL.into()))?;
         }
         for (c, (a, b)) in fast.s.iter().zip(&slow.s).enumerate() {
             prop_assert!((a - b).abs() <= OT_TOL, "S({}, {}): fast {a} vs log {b}", c / k, c % k);
@@ -300,15 +298,14 @@ fn rigid(r: &[[f64; 3]; 3], t: [f64; 3], y: &Point) -> Point {
     })
 }
 
+/// The 16 entries within `TOL` ([`Tol::scaled`]).
 fn close_transform(got: &Transform, want: &Transform, what: &str) -> Result<(), TestCaseError> {
-    for (k, (g, w)) in got.iter().flatten().zip(want.iter().flatten()).enumerate() {
-        prop_assert!(
-            (g - w).abs() <= TOL * w.abs().max(1.0),
-            "{what}[{}][{}]: {g} vs {w}",
-            k / 4,
-            k % 4
-        );
-    }
+    check(
+        what,
+        got.as_flattened(),
+        want.as_flattened(),
+        Tol::scaled(TOL.into()),
+    )?;
     Ok(())
 }
 
@@ -655,11 +652,8 @@ proptest! {
         prop_assert_eq!(hypotheses as usize, pairs);
         prop_assert_eq!(inliers as usize, total);
         let (r, tr) = scene.motion;
-        for (xc, yc) in x.iter().zip(&y) {
-            let want = rigid(&r, tr, yc);
-            for a in 0..3 {
-                prop_assert!((xc[a] - want[a]).abs() <= TOL * want[a].abs().max(1.0));
-            }
+        for (i, (xc, yc)) in x.iter().zip(&y).enumerate() {
+            check(&format!("x[{i}]"), xc, &rigid(&r, tr, yc), Tol::scaled(TOL.into()))?;
         }
         prop_assert!(w.iter().all(|&v| v > 0.9 && v <= 1.0 + 1e-6), "{:?}", w);
         let sum: f64 = w.iter().map(|&v| v as f64).sum();

@@ -13,7 +13,13 @@ use speal_core::transformer::{self, CloudInput, EmbeddingMode, Observed, plan};
 use speal_core::workspace::{Capacity, Carver};
 use speal_core::{Error, Model};
 use speal_exporter::blob::AlignedBytes;
-use speal_host_tests::golden::{Golden, Npz, worst};
+use speal_host_tests::golden::{Golden, Npz};
+use speal_testkit::{Tol, assert_close};
+
+/// The worst error of `got` against `want` at `tol` ([`Tol::scaled`]); fails past it.
+fn worst(name: &str, got: &[f32], want: &[f32], tol: f32) -> f32 {
+    assert_close(name, got, want, Tol::scaled(tol.into())) as f32
+}
 use speal_host_tests::{golden_blob, golden_config};
 
 const CASES: [&str; 2] = ["geotransformer_kitti_small", "geotransformer_3dmatch_small"];

@@ -21,6 +21,7 @@ use speal_core::{Error, Model, ModelConfig, skeleton};
 use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::StateDict;
 use speal_host_tests::{arb_config, random_state};
+use speal_testkit::Tol;
 use speal_trainer::reference::burn::tensor::{Tensor, TensorData as Data};
 use speal_trainer::reference::{CoarseHead, plain_device};
 
@@ -109,26 +110,9 @@ fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
     t.clone().try_into_vec_as::<f32>().unwrap()
 }
 
+/// Core against reference within `TOL` ([`Tol::scaled`]).
 fn close(name: &str, got: &[f32], want: &[f32]) -> Result<(), TestCaseError> {
-    prop_assert_eq!(got.len(), want.len(), "{}: length", name);
-    let bad: Vec<usize> = got
-        .iter()
-        .zip(want)
-        .enumerate()
-        .filter(|(_, (g, w))| (*g - *w).abs() / w.abs().max(1.0) > TOL)
-        .map(|(i, _)| i)
-        .collect();
-    if let Some(&i) = bad.first() {
-        prop_assert!(
-            false,
-            "{}[{}]: core {} vs reference {} ({} elements off)",
-            name,
-            i,
-            got[i],
-            want[i],
-            bad.len()
-        );
-    }
+    speal_testkit::check(name, got, want, Tol::scaled(TOL.into()))?;
     Ok(())
 }
 

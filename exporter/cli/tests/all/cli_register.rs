@@ -369,20 +369,11 @@ fn register_is_deterministic_across_runs_and_processes() {
     assert!(!a.1.is_empty() && a.1 == b.1, "the dump files differ");
 }
 
-fn write_npy_f64(path: &Path, points: &[[f64; 3]]) {
-    use npyz::WriterBuilder as _;
-    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
-    let mut w = npyz::WriteOptions::<f64>::new()
-        .default_dtype()
-        .shape(&[points.len() as u64, 3])
-        .writer(file)
-        .begin_nd()
-        .unwrap();
-    w.extend(points.iter().flatten().copied()).unwrap();
-    w.finish().unwrap();
+pub(crate) fn write_npy_f64(path: &Path, points: &[[f64; 3]]) {
+    speal_exporter::cloud::npy::write_points(path, points).unwrap();
 }
 
-fn register_json(args: &[&Path], json: &Path) -> (serde_json::Value, Output) {
+pub(crate) fn register_json(args: &[&Path], json: &Path) -> (serde_json::Value, Output) {
     let out = speal()
         .arg("register")
         .args(args)
@@ -399,7 +390,7 @@ fn register_json(args: &[&Path], json: &Path) -> (serde_json::Value, Output) {
 
 /// The firmware's pair (3DMatch redkitchen 0 ← 5 at 8 cm, raw little-endian f32) and its
 /// trained `speal-micro` blob, which registers it (RRE 0.85°, RTE 0.04 m).
-fn firmware(name: &str) -> PathBuf {
+pub(crate) fn firmware(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../host-tests/firmware/data")
         .join(name)

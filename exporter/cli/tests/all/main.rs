@@ -2,6 +2,7 @@
 
 mod cli;
 mod cli_baseline;
+mod cli_hostile;
 mod cli_register;
 mod eval;
 mod import_export;

@@ -669,6 +669,7 @@ impl CoarseHead {
 mod tests {
     use burn::module::Param;
     use burn::tensor::{Distribution, Tensor};
+    use speal_testkit::{Tol, assert_close};
 
     use super::super::blocks::Linear;
     use super::super::embedding::FactoredEmbedding;
@@ -690,9 +691,17 @@ mod tests {
         }
     }
 
-    fn max_abs_diff<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> (f32, f32) {
-        let scale = b.clone().abs().max().into_scalar::<f32>();
-        ((a - b).abs().max().into_scalar::<f32>(), scale)
+    /// `got` within `t` of `want` at the scale of `want`'s largest entry (the bound of a
+    /// sum reordered: absolute, in units of the operands); returns that scale.
+    fn assert_near<const D: usize>(name: &str, got: Tensor<D>, want: Tensor<D>, t: f64) -> f32 {
+        let scale = want.clone().abs().max().into_scalar::<f32>();
+        let values = |x: Tensor<D>| x.into_data().try_into_vec::<f32>().unwrap();
+        let tol = Tol {
+            t,
+            floor: f64::from(scale),
+        };
+        assert_close(name, &values(got), &values(want), tol);
+        scale
     }
 
     /// The folded pair scores equal the literal projection of every pair embedding.
@@ -705,9 +714,8 @@ mod tests {
         let literal = pair_scores(&q, split_pair_heads(pair_linear(&lin, r.clone()), h));
         let folded = projected_pair_scores(&q, &lin, &r);
         assert_eq!(folded.dims(), [h, l, m]);
-        let (err, scale) = max_abs_diff(folded, literal);
+        let scale = assert_near("folded pair scores", folded, literal, 1e-5);
         assert!(scale > 0.5, "degenerate problem");
-        assert!(err <= 1e-5 * scale, "max |Δ| = {err} at scale {scale}");
     }
 
     /// The host encoding equals the tensor chain it replaced (`x ω`, `sin`, `cos`, `stack`,
@@ -724,15 +732,18 @@ mod tests {
         let literal: Tensor<2> =
             Tensor::stack::<3>(vec![omegas.clone().sin(), omegas.cos()], 2).reshape([n * k, d]);
         let host = super::super::embedding::sinusoidal(&x, 1, &div_term).unwrap();
-        let (err, scale) = max_abs_diff(host, literal.clone());
-        println!("plain: max |Δ| = {err:e}");
-        assert!(scale > 0.5, "degenerate problem");
-        assert!(err <= 2e-6, "plain: max |Δ| = {err}");
+        let plain = |x: Tensor<2>| x.into_data().try_into_vec::<f32>().unwrap();
+        let w = assert_close(
+            "plain",
+            &plain(host),
+            &plain(literal.clone()),
+            Tol::scaled(2e-6),
+        );
+        println!("plain: worst {w:e}");
         let mean = literal.reshape([n, k, d]).mean_dim(1).reshape([n, d]);
         let host = super::super::embedding::sinusoidal(&x, k, &div_term).unwrap();
-        let (err, _) = max_abs_diff(host, mean);
-        println!("mean of {k}: max |Δ| = {err:e}");
-        assert!(err <= 2e-6, "mean: max |Δ| = {err}");
+        let w = assert_close("mean", &plain(host), &plain(mean), Tol::scaled(2e-6));
+        println!("mean of {k}: worst {w:e}");
     }
 
     /// The mean-reduced embedding projects the mean encoding once, as the mean of the k
@@ -758,9 +769,8 @@ mod tests {
         let folded = proj
             .embed(l, dist, (angles, k), Reduce::Mean, &div_term)
             .unwrap();
-        let (err, scale) = max_abs_diff(folded.reshape([l * l, d]), literal);
+        let scale = assert_near("mean embedding", folded.reshape([l * l, d]), literal, 1e-5);
         assert!(scale > 0.5, "degenerate problem");
-        assert!(err <= 1e-5 * scale, "max |Δ| = {err} at scale {scale}");
     }
 
     /// The factored r^s terms of a self layer (its scores through `proj_s`, and E′) equal the
@@ -783,12 +793,9 @@ mod tests {
             &q,
             split_pair_heads(pair_linear(&proj_s, literal_r.clone()), h),
         );
-        let (err, scale) = max_abs_diff(skeleton_pair_scores(&q, &proj_s, &rs), literal);
+        let factored = skeleton_pair_scores(&q, &proj_s, &rs);
+        let scale = assert_near("scores", factored, literal, 1e-5);
         assert!(scale > 0.5, "degenerate problem");
-        assert!(
-            err <= 1e-5 * scale,
-            "scores: max |Δ| = {err} at scale {scale}"
-        );
 
         let a = burn::tensor::activation::softmax(random([h, l, l]).mul_scalar(3.0), 2);
         let r = split_pair_heads(literal_r, h);
@@ -799,8 +806,7 @@ mod tests {
                     .matmul(r)
                     .reshape([h, l, d / h]),
             );
-        let (err, scale) = max_abs_diff(skeleton_e_prime(&a, &rs), literal_e);
+        let scale = assert_near("E′", skeleton_e_prime(&a, &rs), literal_e, 1e-5);
         assert!(scale > 0.5, "degenerate problem");
-        assert!(err <= 1e-5 * scale, "E′: max |Δ| = {err} at scale {scale}");
     }
 }

@@ -202,6 +202,7 @@ pub fn load(run: &Path) -> Result<Checkpoint, CheckpointError> {
 mod tests {
     use super::*;
     use speal_exporter::import::TensorData;
+    use speal_testkit::{Tol, assert_close};
 
     /// A checkpoint whose weights and both moments are `w`.
     fn checkpoint_of(w: StateDict, state: RunState) -> Checkpoint {
@@ -318,16 +319,11 @@ mod tests {
         let back = load(dest.path()).unwrap();
         assert_eq!(back.state, ckpt.state);
         assert_eq!(back.adam.steps, 3);
-        let close = |got: &[f32], rel: f32| {
-            got.iter()
-                .zip(&values)
-                .all(|(g, v)| (g - v).abs() <= rel * v.abs() + 1e-30)
-        };
-        assert!(close(
-            &back.weights.tensors["a.weight"].values,
-            1.0 / 2048.0
-        ));
-        assert!(close(&back.adam.v.tensors["a.weight"].values, 1.0 / 256.0));
+        // f16 and bf16 rounding: half an ulp of 11 and 8 significant bits.
+        let weights = &back.weights.tensors["a.weight"].values;
+        assert_close("f16 weights", weights, &values, Tol::relative(1.0 / 2048.0));
+        let moments = &back.adam.v.tensors["a.weight"].values;
+        assert_close("bf16 moments", moments, &values, Tol::relative(1.0 / 256.0));
         for name in RUN_FILES {
             assert_eq!(
                 std::fs::read_to_string(dest.path().join(name)).unwrap(),

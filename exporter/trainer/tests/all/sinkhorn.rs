@@ -6,6 +6,7 @@
 
 use burn::tensor::{Bool, DType, Tensor, TensorData};
 use speal_exporter::blob::SplitMix64;
+use speal_testkit::{Tol, assert_close};
 use speal_trainer::reference::autodiff_device;
 use speal_trainer::reference::registration::{MASKED, optimal_transport_with};
 use speal_trainer::train::loss::point_matching_loss;
@@ -122,37 +123,25 @@ fn fused(c: &Case, iterations: usize) -> speal_trainer::train::sinkhorn::FusedLo
     .unwrap()
 }
 
-/// The largest absolute difference.
-fn worst(a: &[f64], b: impl IntoIterator<Item = f64>) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
-
 /// Fused (f32) against the tensor form in f64. The loss and log Q are sums of f32 terms of
 /// magnitude ≤ 10 over ≤ 100 iterations: they agree to 1e-4; the gradients are O(1/#labels)
 /// and agree to 1e-5.
 fn check(c: &Case, iterations: usize) {
     let (loss, log_q, gs, ga) = tensor_form(c, iterations, DType::F64);
     let f = fused(c, iterations);
-    assert!(
-        (f.loss - loss).abs() <= 1e-4 * loss.abs().max(1.0),
-        "loss: fused {} vs tensor {loss}",
-        f.loss
-    );
+    assert_close("loss", &[f.loss], &[loss], Tol::scaled(1e-4));
     // Cells the tensor form masks hold −1e12 in both.
     let valid_q: Vec<usize> = (0..log_q.len())
         .filter(|&i| log_q[i] > MASKED / 2.0)
         .collect();
-    for &i in &valid_q {
-        assert!(
-            (f64::from(f.log_q[i]) - log_q[i]).abs() <= 1e-4,
-            "log Q cell {i}: fused {} vs tensor {}",
-            f.log_q[i],
-            log_q[i]
-        );
-    }
+    let fused_q: Vec<f32> = valid_q.iter().map(|&i| f.log_q[i]).collect();
+    let tensor_q: Vec<f64> = valid_q.iter().map(|&i| log_q[i]).collect();
+    assert_close(
+        "log Q (valid cells)",
+        &fused_q,
+        &tensor_q,
+        Tol::scaled(1e-4),
+    );
     for (i, &q) in log_q.iter().enumerate() {
         if q <= MASKED / 2.0 {
             assert_eq!(
@@ -162,13 +151,9 @@ fn check(c: &Case, iterations: usize) {
             );
         }
     }
-    let d = worst(&gs, f.grad_scores.iter().map(|&g| f64::from(g)));
-    assert!(d <= 1e-5, "score gradients differ by {d}");
-    assert!(
-        (f.grad_alpha - ga).abs() <= 1e-5,
-        "α gradient: fused {} vs tensor {ga}",
-        f.grad_alpha
-    );
+    // Gradients are O(1/#labels) ≪ 1: the bound is absolute.
+    assert_close("score gradients", &f.grad_scores, &gs, Tol::scaled(1e-5));
+    assert_close("α gradient", &[f.grad_alpha], &[ga], Tol::scaled(1e-5));
     // The gradients are not trivially zero.
     assert!(
         gs.iter().any(|g| g.abs() > 1e-3),
@@ -205,9 +190,9 @@ fn fused_sinkhorn_agrees_with_the_f32_training_form() {
     let c = case(4, 2, 8, false);
     let (loss, _, gs, ga) = tensor_form(&c, 100, DType::F32);
     let f = fused(&c, 100);
-    assert!((f.loss - loss).abs() <= 1e-4 * loss.abs().max(1.0));
-    assert!(worst(&gs, f.grad_scores.iter().map(|&g| f64::from(g))) <= 1e-5);
-    assert!((f.grad_alpha - ga).abs() <= 1e-5);
+    assert_close("loss", &[f.loss], &[loss], Tol::scaled(1e-4));
+    assert_close("score gradients", &f.grad_scores, &gs, Tol::scaled(1e-5));
+    assert_close("α gradient", &[f.grad_alpha], &[ga], Tol::scaled(1e-5));
 }
 
 #[test]
