@@ -1,8 +1,8 @@
 //! Validation of the two input clouds against the model and the capacity (spec §1).
 
+use crate::arena::Capacity;
 use crate::config::ModelConfig;
 use crate::error::{CloudId, Error, Resource, Result, Shortage};
-use crate::workspace::Capacity;
 
 /// A point: x, y, z in metres.
 pub type Point = [f32; 3];

@@ -24,6 +24,7 @@ compile_error!(
     "speal-core views little-endian blob tensors in place and needs a little-endian target"
 );
 
+pub mod arena;
 pub mod backbone;
 pub mod blob;
 pub mod config;

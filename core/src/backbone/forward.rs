@@ -6,6 +6,7 @@
 //! level (facts §1.6) and die with it; the decoder reads only the nearest coarser point of each
 //! point (column 0 of `upsampling[s]`, facts §3.3), so only that column is built.
 
+use crate::arena::{Capacity, Carver};
 use crate::backbone::layout::{
     self, Kind, Plan, Steps, block_step, decoder_step, head_step, level_step, typed,
 };
@@ -20,7 +21,6 @@ use crate::input::Point;
 use crate::model::schema::Scope;
 use crate::pyramid::radius::{RadiusScratch, radius_table};
 use crate::pyramid::{Level, PyramidView, Table};
-use crate::workspace::{Capacity, Carver};
 
 /// Backbone outputs, borrowed from the workspace.
 #[derive(Debug)]

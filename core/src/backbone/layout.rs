@@ -15,12 +15,12 @@
 //! product, then the fine product written over the skip features. The head (SEM, transformer,
 //! matching, registration) is one buffer of the last step, carved by its stages in order.
 
+use crate::arena::Capacity;
+use crate::arena::size::{pad, prod};
 use crate::backbone::ops::KPCONV_CHUNK;
 use crate::backbone::plan::{WIDEN_COLS, decoder_out, feature_width, max_kpconv_in, max_linear_in};
 use crate::config::{MAX_STAGES, ModelConfig};
 use crate::error::{Error, Resource, Result};
-use crate::workspace::Capacity;
-use crate::workspace::size::{pad, prod};
 
 const F32: usize = 4;
 const IDX: usize = 4;
@@ -145,7 +145,7 @@ pub struct Buffer {
     pub first: u16,
     /// Last step it is live.
     pub last: u16,
-    /// Byte offset in the planned arena ([`crate::workspace::REGION_ALIGN`]-aligned).
+    /// Byte offset in the planned arena ([`crate::arena::REGION_ALIGN`]-aligned).
     pub offset: usize,
 }
 
@@ -158,7 +158,7 @@ impl Buffer {
         offset: 0,
     };
 
-    /// Size padded to [`crate::workspace::REGION_ALIGN`] (saturating, [`pad`]).
+    /// Size padded to [`crate::arena::REGION_ALIGN`] (saturating, [`pad`]).
     pub const fn padded(&self) -> usize {
         pad(self.bytes)
     }
@@ -350,7 +350,7 @@ pub struct Plan {
     buffers: [Buffer; MAX_BUFFERS],
     count: usize,
     /// Bytes of the planned arena (the end of the highest buffer; `usize::MAX` when it does
-    /// not fit in the address space, see [`crate::workspace::size`]).
+    /// not fit in the address space, see [`crate::arena::size`]).
     pub bytes: usize,
 }
 

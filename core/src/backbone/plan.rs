@@ -1,8 +1,8 @@
 //! Widths the backbone's memory plan ([`crate::backbone::layout`]) is sized by.
 
+use crate::arena::Capacity;
+use crate::arena::size::prod;
 use crate::config::ModelConfig;
-use crate::workspace::Capacity;
-use crate::workspace::size::prod;
 
 /// Columns of a weight block widened from f16 at a time.
 pub const WIDEN_COLS: usize = 64;

@@ -17,12 +17,12 @@ pub use cds::{CoarseCorrespondence, CorrKind, HybridSet, SkeletalSet};
 pub use partition::{Partition, point_to_node_partition};
 pub use superpoint::superpoint_matching;
 
+use crate::arena::{Capacity, Carver};
 use crate::config::ModelConfig;
 use crate::error::{CloudId, Error, Resource, Result};
 use crate::input::Point;
 use crate::transformer::CloudFeatures;
 use crate::transformer::geometry::sq_norms;
-use crate::workspace::{Capacity, Carver};
 use cds::SpectralScratch;
 use partition::{PartitionBuffers, PartitionScratch, check_finite};
 use plan::index;

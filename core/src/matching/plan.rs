@@ -4,9 +4,9 @@
 //! sets), then scratch. Nothing grows with the product of two point counts: superpoint
 //! matching streams its score matrix (facts §5.3) and spectral denoising recomputes `M`.
 
+use crate::arena::size::prod;
+use crate::arena::{Capacity, Region};
 use crate::config::ModelConfig;
-use crate::workspace::size::prod;
-use crate::workspace::{Capacity, Region};
 
 const F32: usize = 4;
 const U32: usize = 4;
@@ -96,12 +96,12 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
             if skel { prod(&[k, F32]) } else { 0 },
         ),
     ];
-    crate::workspace::listed(&list, i)
+    crate::arena::listed(&list, i)
 }
 
-/// Bytes of all matching regions, each padded to [`crate::workspace::REGION_ALIGN`].
+/// Bytes of all matching regions, each padded to [`crate::arena::REGION_ALIGN`].
 pub const fn bytes(c: &ModelConfig, cap: &Capacity) -> usize {
-    crate::workspace::plan_bytes!(region, c, cap)
+    crate::arena::plan_bytes!(region, c, cap)
 }
 
 #[cfg(test)]

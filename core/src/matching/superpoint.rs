@@ -41,7 +41,7 @@ pub struct Selection<'a> {
 
 /// Elements of the `sums` scratch of [`superpoint_matching`] for `n` ref and `m` src rows.
 pub const fn sums_len(n: usize, m: usize) -> usize {
-    crate::workspace::size::prod(&[2, n.saturating_add(m)])
+    crate::arena::size::prod(&[2, n.saturating_add(m)])
 }
 
 /// `S_ij` from the dot product of two unit vectors: `exp(−clamp(2 − 2·a·b, min 0))` (the clamp

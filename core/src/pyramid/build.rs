@@ -9,19 +9,20 @@
 //!   (facts §1.4) and is left empty (width 0), as the workspace plan does not size it.
 //!
 //! Regions are taken from the carver in exactly the order of
-//! [`crate::workspace::pyramid_region`]; [`region_count`] of them. [`crate::register`] takes
+//! [`super::plan::region`]; [`region_count`] of them. [`crate::register`] takes
 //! the points ([`carve_points`]) for the whole call and the tables and scratch from a carver
 //! scope the backbone reuses ([`build_into`]).
 
 use heapless::Vec;
 
+use crate::arena::{Capacity, Carver};
 use crate::config::{MAX_STAGES, ModelConfig};
 use crate::error::{CloudId, Error, Resource, Result, Shortage};
 use crate::input::{Point, validate_pair};
 use crate::pyramid::grid::voxelize;
+use crate::pyramid::plan::region as pyramid_region;
 use crate::pyramid::radius::{RadiusScratch, radius_table};
 use crate::pyramid::{Level, PyramidView, Table};
-use crate::workspace::{Capacity, Carver, pyramid_region};
 
 /// Number of workspace regions the pyramid takes: the input, L − 1 point levels,
 /// L + (L − 1) + (L − 2) tables and 4 scratch regions.
@@ -32,7 +33,7 @@ pub const fn region_count(config: &ModelConfig) -> usize {
 
 /// Bytes of the pyramid's regions alone, each padded (the arena [`build`] needs).
 pub const fn bytes(config: &ModelConfig, cap: &Capacity) -> usize {
-    crate::workspace::plan_bytes!(pyramid_region, config, cap)
+    crate::arena::plan_bytes!(pyramid_region, config, cap)
 }
 
 /// Hands out the pyramid's regions in plan order, checking each against [`pyramid_region`].
@@ -268,7 +269,7 @@ pub fn levels_into<'w>(
     src_points: &[Point],
 ) -> Result<Vec<Level<'w>, MAX_STAGES>> {
     config.validate()?;
-    cap.validate(config)?;
+    cap.check(config)?;
     validate_pair(config, cap, ref_points, src_points)?;
     let l = config.num_stages();
     let PointRegions { input, points } = points;
@@ -311,7 +312,7 @@ pub fn build_into<'w: 's, 's>(
     src_points: &[Point],
 ) -> Result<Built<'w, 's>> {
     config.validate()?;
-    cap.validate(config)?;
+    cap.check(config)?;
     validate_pair(config, cap, ref_points, src_points)?;
     let Regions {
         neighbors,

@@ -11,6 +11,7 @@ use crate::input::Point;
 
 pub mod build;
 pub mod grid;
+pub mod plan;
 pub mod radius;
 
 pub use build::build;

@@ -12,6 +12,7 @@
 //! order of exact ties to `torch.topk`; with float scores they arise only between zeros of
 //! masked cells, which never pass the threshold).
 
+use crate::arena::{Capacity, Carver};
 use crate::config::ModelConfig;
 use crate::error::{CloudId, Error, Resource, Result};
 use crate::input::Point;
@@ -21,7 +22,6 @@ use crate::registration::optimal_transport::{
     OtPath, OtProblem, OtScratch, SinkhornMode, optimal_transport, patch_scores,
 };
 use crate::registration::plan;
-use crate::workspace::{Capacity, Carver};
 
 /// The fine (level-1) points of one cloud with their features.
 #[derive(Debug, Clone, Copy)]

@@ -4,11 +4,11 @@
 //! no region grows with the number of pairs. Only the dense correspondences grow, bounded by
 //! [`Capacity::correspondences`].
 
+use crate::arena::size::prod;
+use crate::arena::{Capacity, Region};
 use crate::config::ModelConfig;
 use crate::input::Point;
 use crate::registration::optimal_transport::VECTORS;
-use crate::workspace::size::prod;
-use crate::workspace::{Capacity, Region};
 
 const F32: usize = 4;
 const U32: usize = 4;
@@ -75,10 +75,10 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
         ("registration.verify_ref_points", prod(&[verify, POINT])),
         ("registration.verify_src_points", prod(&[verify, POINT])),
     ];
-    crate::workspace::listed(&list, i)
+    crate::arena::listed(&list, i)
 }
 
-/// Bytes of all registration regions, each padded to [`crate::workspace::REGION_ALIGN`].
+/// Bytes of all registration regions, each padded to [`crate::arena::REGION_ALIGN`].
 pub const fn bytes(c: &ModelConfig, cap: &Capacity) -> usize {
-    crate::workspace::plan_bytes!(region, c, cap)
+    crate::arena::plan_bytes!(region, c, cap)
 }

@@ -1,9 +1,9 @@
 //! Workspace regions of the Skeleton Extraction Module (exact sizes; empty without a skeleton).
 
+use crate::arena::size::prod;
+use crate::arena::{Capacity, Region};
 use crate::backbone::plan::WIDEN_COLS;
 use crate::config::ModelConfig;
-use crate::workspace::size::prod;
-use crate::workspace::{Capacity, Region};
 
 const F32: usize = 4;
 
@@ -40,10 +40,10 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
             },
         ),
     ];
-    crate::workspace::listed(&list, i)
+    crate::arena::listed(&list, i)
 }
 
-/// Bytes of all SEM regions, each padded to [`crate::workspace::REGION_ALIGN`].
+/// Bytes of all SEM regions, each padded to [`crate::arena::REGION_ALIGN`].
 pub const fn bytes(c: &ModelConfig, cap: &Capacity) -> usize {
-    crate::workspace::plan_bytes!(region, c, cap)
+    crate::arena::plan_bytes!(region, c, cap)
 }

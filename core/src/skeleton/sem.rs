@@ -1,6 +1,7 @@
 //! The Skeleton Extraction Module forward pass (spec §2): convex weights over the superpoints,
 //! skeleton points `S = Wᵀ P̂`, skeletal features `F̂_s = Wᵀ F̂` and radii `R = Wᵀ D`.
 
+use crate::arena::{Capacity, Carver};
 use crate::config::ModelConfig;
 use crate::error::{CloudId, Error, Result};
 use crate::input::Point;
@@ -11,7 +12,6 @@ use crate::skeleton::params::SemWeights;
 use crate::skeleton::plan;
 use crate::transformer::geometry::distance;
 use crate::transformer::{CloudInput, check_superpoints};
-use crate::workspace::{Capacity, Carver};
 
 /// The skeleton of one cloud, borrowed from the workspace.
 #[derive(Debug, Clone, Copy)]

@@ -2,6 +2,7 @@
 //! the blocks (self layers per cloud, sequential cross layers), `out_proj` and the L2
 //! normalisation.
 
+use crate::arena::{Capacity, Carver};
 use crate::config::{BlockKind, ModelConfig};
 use crate::error::{CloudId, Error, Resource, Result, Shortage};
 use crate::input::Point;
@@ -15,7 +16,6 @@ use crate::transformer::embedding::{
 };
 use crate::transformer::params::TransformerWeights;
 use crate::transformer::plan;
-use crate::workspace::{Capacity, Carver};
 
 /// The coarse input of one cloud: superpoints `P̂` and their backbone features `F̂`
 /// (`n × C_c`, row-major).

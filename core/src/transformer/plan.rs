@@ -2,6 +2,8 @@
 //!
 //! Memory is O(L·d) per cloud plus O(L) per query row (spec §3.6): no region grows with L².
 
+use crate::arena::size::{prod, sum};
+use crate::arena::{Capacity, Region};
 use crate::backbone::plan::WIDEN_COLS;
 use crate::config::ModelConfig;
 use crate::transformer::attention::CROSS_BLOCK;
@@ -10,8 +12,6 @@ use crate::transformer::embedding::{
     ANGLE_TABLE_ENTRIES, DISTANCE_TABLE_ENTRIES, scalar_stride, table_elems,
 };
 use crate::transformer::tables::TABLE_CHUNK;
-use crate::workspace::size::{prod, sum};
-use crate::workspace::{Capacity, Region};
 
 const F32: usize = 4;
 
@@ -138,10 +138,10 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
             prod(&[2, l, t.output_dim as usize, F32]),
         ),
     ];
-    crate::workspace::listed(&list, i)
+    crate::arena::listed(&list, i)
 }
 
-/// Bytes of all transformer regions, each padded to [`crate::workspace::REGION_ALIGN`].
+/// Bytes of all transformer regions, each padded to [`crate::arena::REGION_ALIGN`].
 pub const fn bytes(c: &ModelConfig, cap: &Capacity) -> usize {
-    crate::workspace::plan_bytes!(region, c, cap)
+    crate::arena::plan_bytes!(region, c, cap)
 }
