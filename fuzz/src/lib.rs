@@ -213,6 +213,19 @@ fn bytemuck_bytes(words: &mut [u64]) -> &mut [u8] {
 
 /// Every point cloud reader: the first byte picks the format, the rest is the file.
 pub fn cloud_read(data: &[u8]) {
+    // The LAS reader turns a panic of the `laz` decoder on a damaged stream (its debug
+    // assertions, on in fuzzing builds) into the file's error; the fuzzer's panic hook, which
+    // aborts on every panic, lets those through to the reader and aborts on any other.
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let fuzzer_hook = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            let in_laz = info.location().is_some_and(|l| l.file().contains("/laz-"));
+            if !in_laz {
+                fuzzer_hook(info);
+            }
+        }));
+    });
     let mut input = Input(data);
     let (format, ext) = match input.u8() % 7 {
         0 => (CloudFormat::Ply, "ply"),

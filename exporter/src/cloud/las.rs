@@ -47,16 +47,29 @@ pub(crate) fn read(input: Input<'_>) -> Result<PointSink, CloudError> {
     let mut batch = PointDataBuilder::new().for_header(reader.header()).build();
     let record = u64::from(reader.header().point_format().len()).max(1);
     let per_batch = (BATCH_BYTES / record).clamp(1, BATCH);
-    loop {
-        let n = reader
-            .fill_points(per_batch, &mut batch)
-            .map_err(malformed)?;
-        if n == 0 {
-            break;
+    // A damaged LAZ stream can trip the decoder's own assertions (an arithmetic-coder symbol
+    // out of range, a debug assertion of the `laz` crate, found by fuzzing): that panic is
+    // this file's error, not the process's. Release builds do not assert there.
+    let decoded = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        loop {
+            let n = reader.fill_points(per_batch, &mut batch)?;
+            if n == 0 {
+                return Ok(());
+            }
+            // `x()`, `y()`, `z()` apply the header's scale and offset in f64.
+            for ((x, y), z) in batch.x().zip(batch.y()).zip(batch.z()) {
+                sink.push_f64([x, y, z]);
+            }
         }
-        // `x()`, `y()`, `z()` apply the header's scale and offset in f64.
-        for ((x, y), z) in batch.x().zip(batch.y()).zip(batch.z()) {
-            sink.push_f64([x, y, z]);
+    }));
+    match decoded {
+        Ok(result) => result.map_err(malformed)?,
+        Err(_) => {
+            return Err(CloudError::malformed(
+                path,
+                FORMAT,
+                "the compressed point stream is damaged (the LAZ decoder failed)".to_string(),
+            ));
         }
     }
     Ok(sink)
