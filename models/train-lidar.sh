@@ -26,6 +26,11 @@ export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-1}
 # (ablation) of the present runs, 5e-4 since: the CPU budget is ~10 000 steps, not the
 # official ~200 000 (the log's "resumed" lines record each change).
 LR=${LR:-5e-4}
+# Largest relative heading of the rotation augmentation, degrees: any heading (180) until
+# steps 2 342 (SPEAL) and 2 624 (ablation) of the present runs, 45 since (the log's "resumed"
+# lines record it). The superpoint features did not learn invariance to any heading within the
+# CPU budget, while without the heading draw they separate within a few hundred steps.
+HEADING=${HEADING:-45}
 
 preset() {
     case $1 in
@@ -66,7 +71,7 @@ speal | geo)
     run=$1; shift
     exec "$SPEAL" train --preset "$(preset $run)" --dataset "$DATA/train" --val "$DATA/val" \
         --out "$RUNS/$run" --steps 100000 --point-limit 8000 --lr "$LR" --decay-epochs 4 \
-        --rotation gravity --max-tilt-deg 5 \
+        --rotation gravity --max-tilt-deg 5 --max-heading-deg "$HEADING" \
         --checkpoint-minutes 10 --val-every 500 --val-limit 24 --quiet "$@"
     ;;
 pack)

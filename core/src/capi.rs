@@ -532,6 +532,147 @@ pub unsafe extern "C" fn speal_register_staged(
     context: *mut c_void,
 ) -> i32 {
     code((|| {
+        // SAFETY: the caller's contract.
+        let call = unsafe {
+            Call::read(
+                model,
+                cap,
+                workspace,
+                workspace_len,
+                src,
+                n_src,
+                ref_points,
+                n_ref,
+                outputs,
+                result,
+            )?
+        };
+        let on_stage = |stage: crate::Stage| {
+            if let Some(h) = hook {
+                // SAFETY: the caller's contract for `hook` and `context`.
+                unsafe { h(context, stage as u32) }
+            }
+        };
+        let out = crate::register_staged(
+            call.model,
+            &call.cap,
+            call.workspace,
+            call.src,
+            call.ref_points,
+            crate::Options::default(),
+            on_stage,
+        )?;
+        // SAFETY: the caller's contract.
+        unsafe { write_out(&out, call.outputs.as_ref(), result) }
+    })())
+}
+
+/// `speal_register` with a heading search (`speal_core::heading`): the source is turned about
+/// z by `k · 360° / headings` for `k < headings`, each turned copy registered, and the turn
+/// with the most inliers kept (`headings` 0 or 1: the source as given, `speal_register`
+/// itself). `turned` is scratch for `3 × n_src` floats (may be null when `headings ≤ 1`);
+/// `cap` must fit every turned copy (e.g. a capacity from `speal_capacity_for_points`). On
+/// success `*result` holds the transform of the source as given; the dense correspondences'
+/// source points and the source's skeleton in `outputs` are those of the turned source, and
+/// `*turn` (if non-null) the kept turn in radians (turn them back by `R_z(−turn)`).
+///
+/// # Safety
+/// As `speal_register`; `turned`, if non-null, writable for `3 × n_src` floats and aliasing
+/// no other argument; `turn`, if non-null, writable.
+#[unsafe(no_mangle)]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn speal_register_headings(
+    model: *const SpealModel,
+    cap: *const SpealCapacity,
+    workspace: *mut c_void,
+    workspace_len: usize,
+    turned: *mut f32,
+    src: *const f32,
+    n_src: usize,
+    ref_points: *const f32,
+    n_ref: usize,
+    headings: u32,
+    outputs: *const SpealOutputs,
+    result: *mut SpealResult,
+    turn: *mut f32,
+) -> i32 {
+    code((|| {
+        // SAFETY: the caller's contract.
+        let call = unsafe {
+            Call::read(
+                model,
+                cap,
+                workspace,
+                workspace_len,
+                src,
+                n_src,
+                ref_points,
+                n_ref,
+                outputs,
+                result,
+            )?
+        };
+        let scratch: &mut [crate::input::Point] = if headings <= 1 {
+            &mut []
+        } else if turned.is_null() {
+            return Err(Error::NullArgument);
+        } else if !(turned as usize).is_multiple_of(align_of::<f32>()) {
+            return Err(Error::MemoryMisaligned {
+                required: align_of::<f32>() as u32,
+            });
+        } else {
+            // SAFETY: non-null, aligned, writable for `3 × n_src` floats and unaliased per
+            // the caller's contract; `[f32; 3]` has the alignment of `f32` and no padding.
+            unsafe { core::slice::from_raw_parts_mut(turned.cast::<crate::input::Point>(), n_src) }
+        };
+        let (out, heading) = crate::register_headings(
+            call.model,
+            &call.cap,
+            call.workspace,
+            scratch,
+            call.src,
+            call.ref_points,
+            crate::Options::default(),
+            headings,
+        )?;
+        // SAFETY: the caller's contract.
+        unsafe { write_out(&out, call.outputs.as_ref(), result)? };
+        if !turn.is_null() {
+            // SAFETY: non-null and writable per the caller's contract.
+            unsafe { turn.write(heading.angle) };
+        }
+        Ok(())
+    })())
+}
+
+/// The checked arguments of a registration call.
+struct Call<'a> {
+    model: &'a Model<'a>,
+    cap: Capacity,
+    workspace: &'a mut [u8],
+    src: &'a [crate::input::Point],
+    ref_points: &'a [crate::input::Point],
+    outputs: Option<SpealOutputs>,
+}
+
+impl<'a> Call<'a> {
+    /// Checks and reads the arguments of `speal_register`.
+    ///
+    /// # Safety
+    /// As `speal_register`.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn read(
+        model: *const SpealModel,
+        cap: *const SpealCapacity,
+        workspace: *mut c_void,
+        workspace_len: usize,
+        src: *const f32,
+        n_src: usize,
+        ref_points: *const f32,
+        n_ref: usize,
+        outputs: *const SpealOutputs,
+        result: *mut SpealResult,
+    ) -> Result<Call<'a>, Error> {
         // A null cloud with length 0 is an empty cloud, refused as such by the engine.
         if model.is_null()
             || cap.is_null()
@@ -573,125 +714,130 @@ pub unsafe extern "C" fn speal_register_staged(
             // SAFETY: non-null and readable per the caller's contract.
             Some(unsafe { outputs.read() })
         };
-        let on_stage = |stage: crate::Stage| {
-            if let Some(h) = hook {
-                // SAFETY: the caller's contract for `hook` and `context`.
-                unsafe { h(context, stage as u32) }
-            }
-        };
-        let out = crate::register_staged(
+        Ok(Call {
             model,
-            &cap,
-            ws,
+            cap,
+            workspace: ws,
             src,
-            rp,
-            crate::Options::default(),
-            on_stage,
-        )?;
-        let c = &out.correspondences;
-        let n_corr = c.scores.len();
-        let n_coarse = out.coarse.len();
-        let skel = out.clouds.map(|c| c.skeleton);
-        let n_skel = skel[0].map_or(0, |s| s.points.len());
-        if let Some(o) = &outputs {
-            let short = |n: usize, max: u32, ptrs: &[bool]| {
-                if ptrs.iter().any(|&p| p) && n > max as usize {
-                    Err(Error::CapacityExceeded {
-                        what: Resource::Correspondences,
-                        needed: n as u64,
-                        capacity: max as u64,
-                    })
-                } else {
-                    Ok(())
-                }
-            };
-            let set = |p: *mut f32| !p.is_null();
-            short(
-                n_corr,
-                o.max_correspondences,
-                &[
-                    set(o.corr_ref_points),
-                    set(o.corr_src_points),
-                    set(o.corr_scores),
-                ],
-            )?;
-            short(
-                n_coarse,
-                o.max_coarse,
-                &[
-                    !o.coarse_ref.is_null(),
-                    !o.coarse_src.is_null(),
-                    set(o.coarse_scores),
-                    !o.coarse_kinds.is_null(),
-                ],
-            )?;
-            if n_skel > o.max_skeleton as usize
-                && [
-                    o.ref_skeleton_points,
-                    o.src_skeleton_points,
-                    o.ref_skeleton_radii,
-                    o.src_skeleton_radii,
-                ]
-                .iter()
-                .any(|p| !p.is_null())
-            {
-                return Err(Error::CapacityExceeded {
-                    what: Resource::SkeletonPoints,
-                    needed: n_skel as u64,
-                    capacity: o.max_skeleton as u64,
-                });
+            ref_points: rp,
+            outputs,
+        })
+    }
+}
+
+/// Writes `out` into the caller's `outputs` arrays (checked against their capacities first)
+/// and `*result`.
+///
+/// # Safety
+/// `outputs`' arrays as documented in `SpealOutputs`; `result` non-null and writable.
+unsafe fn write_out(
+    out: &crate::RegisterOutput<'_>,
+    outputs: Option<&SpealOutputs>,
+    result: *mut SpealResult,
+) -> Result<(), Error> {
+    let c = &out.correspondences;
+    let n_corr = c.scores.len();
+    let n_coarse = out.coarse.len();
+    let skel = out.clouds.map(|c| c.skeleton);
+    let n_skel = skel[0].map_or(0, |s| s.points.len());
+    if let Some(o) = outputs {
+        let short = |n: usize, max: u32, ptrs: &[bool]| {
+            if ptrs.iter().any(|&p| p) && n > max as usize {
+                Err(Error::CapacityExceeded {
+                    what: Resource::Correspondences,
+                    needed: n as u64,
+                    capacity: max as u64,
+                })
+            } else {
+                Ok(())
             }
-            let flat = |p: &[crate::input::Point]| -> &[f32] {
-                // SAFETY: `[f32; 3]` is three contiguous floats without padding.
-                unsafe { core::slice::from_raw_parts(p.as_ptr().cast::<f32>(), 3 * p.len()) }
-            };
-            let max3 = |m: u32| m.saturating_mul(3);
-            // SAFETY (all copies below): the arrays are writable for their documented
-            // capacities (caller contract), which the counts were checked against.
-            unsafe {
-                copy_out(
-                    flat(c.ref_points),
-                    o.corr_ref_points,
-                    max3(o.max_correspondences),
-                )?;
-                copy_out(
-                    flat(c.src_points),
-                    o.corr_src_points,
-                    max3(o.max_correspondences),
-                )?;
-                copy_out(c.scores, o.corr_scores, o.max_correspondences)?;
-                copy_out(out.coarse.ref_index, o.coarse_ref, o.max_coarse)?;
-                copy_out(out.coarse.src_index, o.coarse_src, o.max_coarse)?;
-                copy_out(out.coarse.score, o.coarse_scores, o.max_coarse)?;
-                if !o.coarse_kinds.is_null() {
-                    for p in 0..n_coarse {
-                        let kind = out.coarse.kind(p) as u8;
-                        o.coarse_kinds.add(p).write(kind);
-                    }
-                }
-                if let [Some(r), Some(s)] = skel {
-                    copy_out(flat(r.points), o.ref_skeleton_points, max3(o.max_skeleton))?;
-                    copy_out(flat(s.points), o.src_skeleton_points, max3(o.max_skeleton))?;
-                    copy_out(r.radii, o.ref_skeleton_radii, o.max_skeleton)?;
-                    copy_out(s.radii, o.src_skeleton_radii, o.max_skeleton)?;
-                }
-            }
-        }
-        let mut transform = [0.0f32; 16];
-        for (row, t) in transform.chunks_exact_mut(4).zip(out.transform.iter()) {
-            row.copy_from_slice(t);
-        }
-        let r = SpealResult {
-            transform,
-            inliers: out.inliers,
-            num_correspondences: n_corr as u32,
-            num_coarse: n_coarse as u32,
-            num_skeleton: n_skel as u32,
         };
-        // SAFETY: non-null and writable per the caller's contract.
-        unsafe { result.write(r) };
-        Ok(())
-    })())
+        let set = |p: *mut f32| !p.is_null();
+        short(
+            n_corr,
+            o.max_correspondences,
+            &[
+                set(o.corr_ref_points),
+                set(o.corr_src_points),
+                set(o.corr_scores),
+            ],
+        )?;
+        short(
+            n_coarse,
+            o.max_coarse,
+            &[
+                !o.coarse_ref.is_null(),
+                !o.coarse_src.is_null(),
+                set(o.coarse_scores),
+                !o.coarse_kinds.is_null(),
+            ],
+        )?;
+        if n_skel > o.max_skeleton as usize
+            && [
+                o.ref_skeleton_points,
+                o.src_skeleton_points,
+                o.ref_skeleton_radii,
+                o.src_skeleton_radii,
+            ]
+            .iter()
+            .any(|p| !p.is_null())
+        {
+            return Err(Error::CapacityExceeded {
+                what: Resource::SkeletonPoints,
+                needed: n_skel as u64,
+                capacity: o.max_skeleton as u64,
+            });
+        }
+        let flat = |p: &[crate::input::Point]| -> &[f32] {
+            // SAFETY: `[f32; 3]` is three contiguous floats without padding.
+            unsafe { core::slice::from_raw_parts(p.as_ptr().cast::<f32>(), 3 * p.len()) }
+        };
+        let max3 = |m: u32| m.saturating_mul(3);
+        // SAFETY (all copies below): the arrays are writable for their documented
+        // capacities (caller contract), which the counts were checked against.
+        unsafe {
+            copy_out(
+                flat(c.ref_points),
+                o.corr_ref_points,
+                max3(o.max_correspondences),
+            )?;
+            copy_out(
+                flat(c.src_points),
+                o.corr_src_points,
+                max3(o.max_correspondences),
+            )?;
+            copy_out(c.scores, o.corr_scores, o.max_correspondences)?;
+            copy_out(out.coarse.ref_index, o.coarse_ref, o.max_coarse)?;
+            copy_out(out.coarse.src_index, o.coarse_src, o.max_coarse)?;
+            copy_out(out.coarse.score, o.coarse_scores, o.max_coarse)?;
+            if !o.coarse_kinds.is_null() {
+                for p in 0..n_coarse {
+                    let kind = out.coarse.kind(p) as u8;
+                    o.coarse_kinds.add(p).write(kind);
+                }
+            }
+            if let [Some(r), Some(s)] = skel {
+                copy_out(flat(r.points), o.ref_skeleton_points, max3(o.max_skeleton))?;
+                copy_out(flat(s.points), o.src_skeleton_points, max3(o.max_skeleton))?;
+                copy_out(r.radii, o.ref_skeleton_radii, o.max_skeleton)?;
+                copy_out(s.radii, o.src_skeleton_radii, o.max_skeleton)?;
+            }
+        }
+    }
+    let mut transform = [0.0f32; 16];
+    for (row, t) in transform.chunks_exact_mut(4).zip(out.transform.iter()) {
+        row.copy_from_slice(t);
+    }
+    let r = SpealResult {
+        transform,
+        inliers: out.inliers,
+        num_correspondences: n_corr as u32,
+        num_coarse: n_coarse as u32,
+        num_skeleton: n_skel as u32,
+    };
+    // SAFETY: non-null and writable per the caller's contract.
+    unsafe { result.write(r) };
+    Ok(())
 }
 
 /// The entry points on the firmware's `speal-micro` blob and a thinned copy of its pair, and

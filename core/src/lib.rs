@@ -29,6 +29,7 @@ pub mod backbone;
 pub mod blob;
 pub mod config;
 pub mod error;
+pub mod heading;
 pub mod input;
 pub mod linalg;
 pub mod matching;
@@ -47,6 +48,7 @@ pub mod capi;
 
 pub use config::{ModelConfig, Preset};
 pub use error::{Error, Result};
+pub use heading::{Heading, register_headings};
 pub use model::Model;
 pub use register::{Options, RegisterOutput, Stage, register, register_staged};
 pub use workspace::{Capacity, workspace_bytes};

@@ -146,6 +146,32 @@ pub fn fit(
     Ok(Fitted { cap, levels })
 }
 
+/// The capacity of [`speal_core::register_headings`] with `headings` turns of `src`: the
+/// levels of every turned copy fitted ([`fit`]) and the largest count of each level kept
+/// (grid subsampling of a turned cloud keeps slightly different counts). `headings` 0 or 1:
+/// [`fit`] itself.
+pub fn fit_headings(
+    config: &ModelConfig,
+    src: &[Point],
+    ref_points: &[Point],
+    max_superpoints: Option<u32>,
+    headings: u32,
+) -> Result<Fitted, FitError> {
+    let mut best = fit(config, src, ref_points, max_superpoints)?;
+    let mut turned = vec![[0.0f32; 3]; src.len()];
+    for k in 1..headings {
+        let angle = speal_core::heading::turn_angle(k, headings);
+        speal_core::heading::turn_about_z(src, angle, &mut turned)?;
+        let next = fit(config, &turned, ref_points, max_superpoints)?;
+        for (s, lv) in next.levels.iter().enumerate().skip(1) {
+            let v = &mut best.cap.level_points[s];
+            *v = (*v).max(lv[0].max(lv[1]));
+        }
+    }
+    best.cap.validate(config)?;
+    Ok(best)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

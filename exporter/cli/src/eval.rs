@@ -27,6 +27,8 @@ pub struct Request<'a> {
     pub rte_m: Option<f64>,
     /// Superpoints per cloud above which a pair is refused (`None`: no limit).
     pub max_superpoints: Option<u32>,
+    /// Heading hypotheses (`speal_core::heading`; 1: the source as given).
+    pub headings: u32,
 }
 
 /// A failure: the message on stderr, exit code 1.
@@ -74,7 +76,9 @@ pub fn run(req: &Request<'_>) -> Result<(), Failure> {
     ) {
         bar.set_style(style);
     }
-    let mut engine = Engine::new(model).with_max_superpoints(req.max_superpoints);
+    let mut engine = Engine::new(model)
+        .with_max_superpoints(req.max_superpoints)
+        .with_headings(req.headings);
     let report = run::evaluate(&dataset, &mut engine, &opts, |rows| {
         let ok = rows.iter().filter(|r| r.success).count();
         bar.set_message(format!("RR {:.1} %", 100.0 * ok as f64 / rows.len() as f64));

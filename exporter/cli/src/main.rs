@@ -149,6 +149,12 @@ struct RegisterArgs {
     /// scale than the data; time and memory grow with the square of the count); 0: no limit.
     #[arg(long, value_name = "N", default_value_t = speal_exporter::capacity::DEFAULT_MAX_SUPERPOINTS)]
     max_superpoints: u32,
+    /// Heading search: register the source turned about z by k·360°/N (k < N) and keep the
+    /// turn with the most inliers, for clouds whose relative heading may exceed what the
+    /// model was trained on (the default LiDAR model: ±45°; N = 4 covers any heading, at 4–5×
+    /// the time); 1: the source as given.
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    headings: u32,
 }
 
 #[derive(Args)]
@@ -182,6 +188,12 @@ struct EvalArgs {
     /// scale than the data; time and memory grow with the square of the count); 0: no limit.
     #[arg(long, value_name = "N", default_value_t = speal_exporter::capacity::DEFAULT_MAX_SUPERPOINTS)]
     max_superpoints: u32,
+    /// Heading search: register the source turned about z by k·360°/N (k < N) and keep the
+    /// turn with the most inliers, for clouds whose relative heading may exceed what the
+    /// model was trained on (the default LiDAR model: ±45°; N = 4 covers any heading, at 4–5×
+    /// the time); 1: the source as given.
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    headings: u32,
 }
 
 #[derive(Args)]
@@ -326,6 +338,7 @@ fn run_eval(a: EvalArgs) -> ExitCode {
         rre_deg: a.rre,
         rte_m: a.rte,
         max_superpoints: (a.max_superpoints > 0).then_some(a.max_superpoints),
+        headings: a.headings,
     };
     match eval::run(&req) {
         Ok(()) => ExitCode::SUCCESS,
@@ -358,6 +371,7 @@ fn run_register(a: RegisterArgs) -> ExitCode {
         gt: a.gt.as_deref(),
         png: a.png.as_deref(),
         max_superpoints: (a.max_superpoints > 0).then_some(a.max_superpoints),
+        headings: a.headings,
     };
     match register::run(&req) {
         Ok(()) => ExitCode::SUCCESS,

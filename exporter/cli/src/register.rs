@@ -61,6 +61,8 @@ pub struct Request<'a> {
     pub png: Option<&'a Path>,
     /// Superpoints per cloud above which the pair is refused (`None`: no limit).
     pub max_superpoints: Option<u32>,
+    /// Heading hypotheses (`speal_core::heading`; 1: the source as given).
+    pub headings: u32,
 }
 
 fn load_cloud(path: &Path) -> Res<CloudF64> {
@@ -148,23 +150,27 @@ pub fn run(req: &Request<'_>) -> Res<()> {
     let load_s = t_load.elapsed().as_secs_f64();
 
     let config = model.config();
-    let cap = capacity::fit(config, &src, &ref_points, req.max_superpoints)
+    let cap = capacity::fit_headings(config, &src, &ref_points, req.max_superpoints, req.headings)
         .map_err(|e| Failure(cloud_message(&e.to_string(), e.cloud(), req)))?
         .cap;
     let bytes = workspace_bytes(config, &cap);
     let mut arena = vec![0u64; bytes.div_ceil(8)];
+    let mut turned = vec![[0.0f32; 3]; if req.headings > 1 { src.len() } else { 0 }];
 
     let t_reg = Instant::now();
-    let out = speal_core::register(
+    let (out, heading) = speal_core::register_headings(
         &model,
         &cap,
         bytemuck::cast_slice_mut(&mut arena),
+        &mut turned,
         &src,
         &ref_points,
         Options::default(),
+        req.headings,
     )
     .map_err(|e| Failure(engine_message(&e, req)))?;
     let register_s = t_reg.elapsed().as_secs_f64();
+    let turn_deg = f64::from(heading.angle).to_degrees();
 
     let dense = out.correspondences.scores.len();
     let coarse = out.coarse.len();
@@ -201,6 +207,13 @@ pub fn run(req: &Request<'_>) -> Res<()> {
         "correspondences: {dense} dense, {coarse} coarse ({coarse_skeleton} skeleton); inliers: {}",
         out.inliers
     );
+    if req.headings > 1 {
+        println!(
+            "heading search: {} turns, kept {turn_deg:.1} deg (the source's intermediate results \
+             and correspondences are those of the turned source)",
+            req.headings
+        );
+    }
     if let Some((rre, rte)) = errors {
         println!("RRE: {rre:.4} deg, RTE: {rte:.4} m");
     }
@@ -221,6 +234,7 @@ pub fn run(req: &Request<'_>) -> Res<()> {
             },
             "points": { "ref": ref_points.len(), "src": src.len() },
             "workspace_bytes": bytes,
+            "heading": { "hypotheses": req.headings, "turn_deg": turn_deg },
             "time": { "register_s": register_s, "load_s": load_s },
         });
         if let Some((rre, rte)) = errors {
@@ -239,7 +253,7 @@ pub fn run(req: &Request<'_>) -> Res<()> {
         }
     }
     if let Some(path) = req.png {
-        picture(path, req, &ref_points, &src, &out)?;
+        picture(path, req, &ref_points, &src, &out, heading.angle)?;
     }
     Ok(())
 }
@@ -251,6 +265,7 @@ fn picture(
     ref_points: &[Point],
     src: &[Point],
     out: &RegisterOutput<'_>,
+    turn: f32,
 ) -> Res<()> {
     use speal_exporter::view;
     let name = |p: &Path| {
@@ -260,10 +275,12 @@ fn picture(
         )
     };
     let c = &out.correspondences;
-    let matches: Vec<(Point, Point)> = c
-        .src_points
-        .iter()
-        .copied()
+    // The correspondences' source points are the turned source's: turned back to the input.
+    let mut src_points = vec![[0.0f32; 3]; c.src_points.len()];
+    speal_core::heading::turn_about_z(c.src_points, -turn, &mut src_points)
+        .map_err(|e| Failure(e.to_string()))?;
+    let matches: Vec<(Point, Point)> = src_points
+        .into_iter()
         .zip(c.ref_points.iter().copied())
         .collect();
     let panels = view::registration_panels(

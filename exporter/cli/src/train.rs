@@ -74,6 +74,11 @@ pub struct TrainArgs {
     /// Largest tilt about x and about y of `--rotation gravity`, degrees.
     #[arg(long, default_value_t = 5.0)]
     max_tilt_deg: f64,
+    /// Largest heading change of `--rotation gravity`, degrees (180: any heading). Below 180,
+    /// the model learns only relative headings within it (scans of one drive, georeferenced
+    /// blocks), and expects pairs within it.
+    #[arg(long, default_value_t = 180.0)]
+    max_heading_deg: f64,
     /// Keep the configuration's neighbour limits instead of calibrating them on the data.
     #[arg(long)]
     no_calibrate: bool,
@@ -165,10 +170,17 @@ fn run_inner(a: &TrainArgs) -> Result<i32, String> {
             a.max_tilt_deg
         ));
     }
+    if !(a.max_heading_deg.is_finite() && (0.0..=180.0).contains(&a.max_heading_deg)) {
+        return Err(format!(
+            "--max-heading-deg {} is not an angle in 0–180°",
+            a.max_heading_deg
+        ));
+    }
     let rotation = match a.rotation {
         RotationArg::Full => Rotation::Full,
         RotationArg::Gravity => Rotation::Gravity {
             max_tilt_deg: a.max_tilt_deg,
+            max_heading_deg: a.max_heading_deg,
         },
     };
     let augmentation = (!a.no_augment).then_some(

@@ -5,7 +5,8 @@
 //! 1. noise: every coordinate of both clouds `+= (U[0,1) − 0.5) · 0.01` (uniform ±0.005 m);
 //! 2. rotation `A` = Euler `zyx` with three angles `U[0, 2π)` (extrinsic:
 //!    `A = R_x(γ) R_y(β) R_z(α)`; [`Rotation::Full`], the official draw) or, for gravity-aligned
-//!    data, a heading `α ~ U[0, 2π)` with tilts `β, γ ~ U(−θ, θ)` ([`Rotation::Gravity`]),
+//!    data, a heading `α ~ U[0, 2π)` (or `U(−h, h)` for a heading bound `h < 180°`) with tilts
+//!    `β, γ ~ U(−θ, θ)` ([`Rotation::Gravity`]),
 //!    applied with probability ½ to the reference
 //!    (`ref ← A ref, R ← A R, t ← A t`), otherwise to the source (`src ← A src, R ← R Aᵀ`);
 //! 3. scale `s = 0.8 + 0.4 · U[0,1)`: both clouds and `t` times `s`;
@@ -40,11 +41,25 @@ pub const TRAIN_POINT_LIMIT: usize = 30_000;
 pub enum Rotation {
     /// Euler `zyx` angles all `U[0, 2π)` (facts §6.5).
     Full,
-    /// Heading `U[0, 2π)` about z; the y and x angles `U(−max_tilt_deg, max_tilt_deg)`.
+    /// Heading about z `U[0, 2π)`, or `U(−max_heading_deg, max_heading_deg)` when that is
+    /// under 180°; the y and x angles `U(−max_tilt_deg, max_tilt_deg)`.
     Gravity {
         /// Largest tilt about y and about x, degrees.
         max_tilt_deg: f64,
+        /// Largest heading change, degrees: 180 (the default, also for runs recorded before
+        /// the bound existed) turns the clouds to any heading. A bound fits data whose two
+        /// clouds face about the same way (scans of one drive, georeferenced blocks); the
+        /// model then expects relative headings within it.
+        #[serde(default = "any_heading")]
+        max_heading_deg: f64,
     },
+}
+
+/// The heading bound of [`Rotation::Gravity`] that allows any heading.
+pub const ANY_HEADING_DEG: f64 = 180.0;
+
+fn any_heading() -> f64 {
+    ANY_HEADING_DEG
 }
 
 /// Which augmentation (facts §6.5).
@@ -153,12 +168,20 @@ pub fn augment(pair: &Pair, aug: &Augmentation, rng: &mut impl Rng) -> (Pair, Dr
     let tau = std::f64::consts::TAU;
     let angles = match aug.rotation {
         Rotation::Full => [0, 1, 2].map(|_| rng.random::<f64>() * tau),
-        Rotation::Gravity { max_tilt_deg } => {
+        Rotation::Gravity {
+            max_tilt_deg,
+            max_heading_deg,
+        } => {
             let tilt = max_tilt_deg.to_radians();
+            let heading = max_heading_deg.to_radians();
             [0, 1, 2].map(|i| {
                 let u = rng.random::<f64>();
                 if i == 0 {
-                    u * tau
+                    if max_heading_deg >= ANY_HEADING_DEG {
+                        u * tau
+                    } else {
+                        (2.0 * u - 1.0) * heading
+                    }
                 } else {
                     (2.0 * u - 1.0) * tilt
                 }
@@ -382,8 +405,32 @@ mod tests {
         assert!(smin < 0.85 && smax > 1.15);
     }
 
-    const GRAVITY: Augmentation =
-        Augmentation::KITTI.with_rotation(Rotation::Gravity { max_tilt_deg: 5.0 });
+    const GRAVITY: Augmentation = Augmentation::KITTI.with_rotation(Rotation::Gravity {
+        max_tilt_deg: 5.0,
+        max_heading_deg: ANY_HEADING_DEG,
+    });
+
+    #[test]
+    fn heading_bound_limits_the_heading() {
+        let pair = exact_pair();
+        let bounded = Augmentation::KITTI.with_rotation(Rotation::Gravity {
+            max_tilt_deg: 5.0,
+            max_heading_deg: 30.0,
+        });
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for _ in 0..400 {
+            let (out, d) = augment(&pair, &bounded, &mut rng);
+            let h = d.angles[0].to_degrees();
+            assert!(h.abs() < 30.0, "{h}");
+            (lo, hi) = (lo.min(h), hi.max(h));
+            assert!(max_residual(&out) < 0.05);
+        }
+        assert!(lo < -25.0 && hi > 25.0, "{lo} {hi}");
+        // A run recorded without the bound reads back as any heading.
+        let old: Rotation = serde_json::from_str(r#"{"gravity":{"max_tilt_deg":5.0}}"#).unwrap();
+        assert_eq!(old, GRAVITY.rotation);
+    }
 
     #[test]
     fn gravity_rotation_turns_the_heading_and_tilts_a_little() {

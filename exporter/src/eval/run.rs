@@ -47,6 +47,8 @@ pub struct Engine<'m> {
     arena: Vec<u64>,
     options: Options,
     max_superpoints: Option<u32>,
+    headings: u32,
+    turned: Vec<Point>,
 }
 
 impl<'m> Engine<'m> {
@@ -58,7 +60,16 @@ impl<'m> Engine<'m> {
             arena: Vec::new(),
             options: Options::default(),
             max_superpoints: Some(crate::capacity::DEFAULT_MAX_SUPERPOINTS),
+            headings: 1,
+            turned: Vec::new(),
         }
+    }
+
+    /// The same engine with a heading search of `headings` turns (`speal_core::heading`;
+    /// 0 or 1: none).
+    pub fn with_headings(mut self, headings: u32) -> Self {
+        self.headings = headings.max(1);
+        self
     }
 
     /// The same engine with another superpoint limit (`None`: none).
@@ -81,26 +92,43 @@ impl<'m> Engine<'m> {
 impl Registrar for Engine<'_> {
     fn register(&mut self, src: &[Point], ref_points: &[Point]) -> Result<Registered, String> {
         let config = self.model.config();
-        let cap = crate::capacity::fit(config, src, ref_points, self.max_superpoints)
-            .map_err(|e| format!("engine: {e}"))?
-            .cap;
+        let cap = crate::capacity::fit_headings(
+            config,
+            src,
+            ref_points,
+            self.max_superpoints,
+            self.headings,
+        )
+        .map_err(|e| format!("engine: {e}"))?
+        .cap;
         let words = workspace_bytes(config, &cap).div_ceil(8);
         if self.arena.len() < words {
             self.arena.resize(words, 0);
         }
         let arena: &mut [u8] = bytemuck::cast_slice_mut(&mut self.arena);
-        let out = speal_core::register(&self.model, &cap, arena, src, ref_points, self.options)
-            .map_err(|e| format!("engine: {e}"))?;
+        if self.headings > 1 && self.turned.len() < src.len() {
+            self.turned.resize(src.len(), [0.0; 3]);
+        }
+        let (out, heading) = speal_core::register_headings(
+            &self.model,
+            &cap,
+            arena,
+            &mut self.turned,
+            src,
+            ref_points,
+            self.options,
+            self.headings,
+        )
+        .map_err(|e| format!("engine: {e}"))?;
         let c = &out.correspondences;
+        // Source points of the turned source, turned back to the input's frame.
+        let mut src_points = vec![[0.0f32; 3]; c.src_points.len()];
+        speal_core::heading::turn_about_z(c.src_points, -heading.angle, &mut src_points)
+            .map_err(|e| format!("engine: {e}"))?;
         Ok(Registered {
             transform: geometry::from_f32(&out.transform),
             inliers: out.inliers,
-            correspondences: c
-                .ref_points
-                .iter()
-                .copied()
-                .zip(c.src_points.iter().copied())
-                .collect(),
+            correspondences: c.ref_points.iter().copied().zip(src_points).collect(),
         })
     }
 }

@@ -518,3 +518,63 @@ fn register_georeferenced_pair_as_well_as_near_the_origin() {
     assert!(err.contains("src_huge.npy: coordinates reach"), "{err}");
     assert!(err.contains("check the units"), "{err}");
 }
+
+/// `--headings 4` on the firmware pair with its source turned by a quarter turn about z (the
+/// trained micro blob learned the pair in one attitude only): the search keeps the turn that
+/// undoes it (270°), the transform maps the turned source as its ground truth says, and the
+/// JSON reports the search; `--headings 0` is a usage error.
+#[test]
+fn register_heading_search_undoes_a_quarter_turn() {
+    use speal_exporter::geometry::{axis_angle, compose, read_transform};
+    let dir = tempfile::tempdir().unwrap();
+    let quarter = std::f64::consts::FRAC_PI_2;
+    let turn = axis_angle([0.0, 0.0, 1.0], quarter, [0.0; 3]);
+    let src: Vec<[f64; 3]> = firmware_points("src.f32")
+        .iter()
+        .map(|p| speal_exporter::geometry::apply(&turn, *p))
+        .collect();
+    let src_path = dir.path().join("src_turned.npy");
+    write_npy_f64(&src_path, &src);
+    let ref_path = dir.path().join("ref.npy");
+    write_npy_f64(&ref_path, &firmware_points("ref.f32"));
+    let gt = read_transform(&firmware("gt.txt")).unwrap();
+    let back = axis_angle([0.0, 0.0, 1.0], -quarter, [0.0; 3]);
+    let gt_turned = compose(&gt, &back);
+    let gt_path = dir.path().join("gt.txt");
+    let text: Vec<String> = gt_turned
+        .iter()
+        .flatten()
+        .map(|v| format!("{v:.15e}"))
+        .collect();
+    std::fs::write(&gt_path, text.join(" ")).unwrap();
+    let model = firmware("micro.speal");
+    let (doc, out) = register_json(
+        &[
+            Path::new("--model"),
+            &model,
+            &src_path,
+            &ref_path,
+            Path::new("--gt"),
+            &gt_path,
+            Path::new("--headings"),
+            Path::new("4"),
+        ],
+        &dir.path().join("out.json"),
+    );
+    assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
+    assert_eq!(doc["heading"]["hypotheses"], 4, "{doc}");
+    let turn_deg = doc["heading"]["turn_deg"].as_f64().unwrap();
+    assert!((turn_deg - 270.0).abs() < 1e-3, "{doc}");
+    let (rre, rte) = (
+        doc["rre_deg"].as_f64().unwrap(),
+        doc["rte_m"].as_f64().unwrap(),
+    );
+    assert!(rre < 15.0 && rte < 0.3, "RRE {rre}°, RTE {rte} m");
+    let bad = speal()
+        .args(["register", "--headings", "0"])
+        .arg(&src_path)
+        .arg(&ref_path)
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
+}
