@@ -277,23 +277,23 @@ mod tests {
         assert_eq!(size::fits(isize::MAX as usize + 1), None);
     }
 
-    /// The byte counts of every preset at two planning capacities, as before the sizes
-    /// saturated (and the same on 32- and 64-bit targets).
+    /// The byte counts of every preset at two planning capacities (the same on 32- and 64-bit
+    /// targets; the GEMM's packing panels included).
     #[test]
     fn realistic_workspace_bytes_are_unchanged() {
         let flat = Capacity::for_points(20_000);
         let lidar = Capacity::geometric_ratio(20_000, 5, 2);
         let pinned: [(Preset, usize, usize); 10] = [
-            (Preset::GeoTransformerKitti, 1_037_701_888, 62_838_016),
-            (Preset::GeoTransformer3DMatch, 554_662_144, 57_523_200),
-            (Preset::SpealKitti, 1_037_701_888, 64_230_656),
-            (Preset::GeoTransformerKittiSmall, 278_153_536, 19_837_952),
-            (Preset::GeoTransformer3DMatchSmall, 133_928_384, 16_822_784),
-            (Preset::SpealKittiSmall, 274_422_400, 19_837_952),
-            (Preset::SpealLidar, 279_693_568, 15_362_880),
-            (Preset::GeoTransformerLidar, 284_510_528, 15_362_880),
-            (Preset::SpealTiny, 147_025_088, 15_075_328),
-            (Preset::SpealMicro, 118_908_096, 12_405_568),
+            (Preset::GeoTransformerKitti, 1_037_882_112, 63_018_240),
+            (Preset::GeoTransformer3DMatch, 555_092_224, 58_133_504),
+            (Preset::SpealKitti, 1_037_882_112, 64_410_880),
+            (Preset::GeoTransformerKittiSmall, 278_436_928, 20_018_176),
+            (Preset::GeoTransformer3DMatchSmall, 134_323_648, 17_003_008),
+            (Preset::SpealKittiSmall, 275_200_640, 20_018_176),
+            (Preset::SpealLidar, 280_254_720, 17_437_504),
+            (Preset::GeoTransformerLidar, 285_071_680, 15_543_104),
+            (Preset::SpealTiny, 139_976_000, 15_255_552),
+            (Preset::SpealMicro, 119_459_008, 13_136_704),
         ];
         for (p, at_flat, at_lidar) in pinned {
             let c = p.config();
@@ -309,7 +309,7 @@ mod tests {
         const LIDAR: Capacity = Capacity::geometric_ratio(20_000, 5, 2);
         const KITTI: usize = workspace_bytes(&Preset::SpealKitti.config(), &LIDAR);
         const SMALL: usize = workspace_bytes(&Preset::SpealKittiSmall.config(), &LIDAR);
-        assert_eq!((KITTI, SMALL), (64_230_656, 19_837_952));
+        assert_eq!((KITTI, SMALL), (64_410_880, 20_018_176));
     }
 
     /// A capacity whose workspace exceeds the address space is refused with a typed error (on
@@ -331,8 +331,8 @@ mod tests {
         let mut empty = Arena::<0>::new();
         #[cfg(target_pointer_width = "64")]
         {
-            assert_eq!(checked_workspace_bytes(&kitti, &big), Some(5_179_461_888));
-            assert_eq!(checked_workspace_bytes(&dm, &big), Some(2_749_222_144));
+            assert_eq!(checked_workspace_bytes(&kitti, &big), Some(5_179_642_112));
+            assert_eq!(checked_workspace_bytes(&dm, &big), Some(2_749_652_224));
             for p in Preset::ALL {
                 let c = p.config();
                 for cap in [huge, dense] {
@@ -347,7 +347,7 @@ mod tests {
                 Workspace::new(empty.as_mut_slice(), &kitti, &big).err(),
                 Some(Error::CapacityExceeded {
                     what: Resource::Bytes,
-                    needed: 5_179_461_888,
+                    needed: 5_179_642_112,
                     capacity: 0
                 })
             );
@@ -359,7 +359,7 @@ mod tests {
             assert_eq!(workspace_bytes(&kitti, &big), usize::MAX);
             assert_eq!(checked_workspace_bytes(&kitti, &big), None);
             // Below 4 GiB but above `isize::MAX`: exact, and still no slice can hold it.
-            assert_eq!(workspace_bytes(&dm, &big), 2_749_222_144);
+            assert_eq!(workspace_bytes(&dm, &big), 2_749_652_224);
             assert_eq!(checked_workspace_bytes(&dm, &big), None);
             for p in Preset::ALL {
                 let c = p.config();

@@ -8,7 +8,7 @@
 //!
 //! Regenerate the golden (only when the engine's arithmetic changes on purpose):
 //! `SPEAL_BLESS=1 cargo test -p speal-core --release --test firmware_golden`.
-//! With the `std` feature (the packed SIMD GEMM) the bits differ by design; the transform is
+//! With the `std` feature (the GEMM's fast mode: FMA kernels) the bits differ by design; the transform is
 //! then compared within 1e-4 per entry.
 
 use std::path::PathBuf;

@@ -21,6 +21,7 @@ use crate::backbone::ops::KPCONV_CHUNK;
 use crate::backbone::plan::{WIDEN_COLS, decoder_out, feature_width, max_kpconv_in, max_linear_in};
 use crate::config::{MAX_STAGES, ModelConfig};
 use crate::error::{Error, Resource, Result};
+use crate::linalg::dense::scratch_floats;
 
 const F32: usize = 4;
 const IDX: usize = 4;
@@ -70,7 +71,8 @@ pub enum Kind {
 pub const ROW_SUMS: Kind = Kind::Shared(0);
 /// GroupNorm statistics (f64).
 pub const STATS: Kind = Kind::Shared(1);
-/// Weights widened from f16.
+/// The GEMM scratch: the packing panels, then weights widened from f16
+/// ([`crate::linalg::dense::split_scratch`]).
 pub const WIDEN: Kind = Kind::Shared(2);
 /// The decoder's fine-product tile.
 pub const TILE: Kind = Kind::Shared(3);
@@ -254,7 +256,7 @@ const fn buffers(c: &ModelConfig, cap: &Capacity, head: usize, tables: bool) -> 
     let shared = [
         prod(&[n(cap, 0), F32]),
         prod(&[2, c.stage_channels(l - 1), 8]),
-        prod(&[WIDEN_COLS, widest_k, F32]),
+        prod(&[scratch_floats(prod(&[WIDEN_COLS, widest_k])), F32]),
         prod(&[TILE_ROWS, widest_out, F32]),
         prod(&[t, np, 8]),
         prod(&[t, np, 8]),

@@ -2,7 +2,7 @@
 //! the blob (f32) or widened block by block (f16): PyTorch `Linear` and KPConv weights.
 
 use crate::error::{Error, Result};
-use crate::linalg::{MatMut, MatRef, gemm};
+use crate::linalg::{MatMut, MatRef, PACK_LEN, gemm};
 use crate::tensor::{TensorData, TensorView};
 
 /// How a weight tensor maps the input width `k` to the output width `n`.
@@ -20,8 +20,22 @@ pub enum WeightLayout {
     },
 }
 
-/// `c[m × n] (+)= a[m × k] · W`, with `W` read in place (f32) or widened block by block into
-/// `widen` (f16). `c` is row-major with row stride `ldc` (≥ n).
+/// Floats of the GEMM scratch of [`matmul_weight`] and [`linear`] for f16 blocks of
+/// `widen_floats`: the packing panels ([`PACK_LEN`]) then the f16 widening block.
+pub const fn scratch_floats(widen_floats: usize) -> usize {
+    PACK_LEN.saturating_add(widen_floats)
+}
+
+/// Splits a GEMM scratch ([`scratch_floats`]) into the packing panels (the first [`PACK_LEN`]
+/// floats, or all of a shorter slice) and the f16 widening block (the rest).
+pub fn split_scratch(scratch: &mut [f32]) -> (&mut [f32], &mut [f32]) {
+    let at = PACK_LEN.min(scratch.len());
+    scratch.split_at_mut(at)
+}
+
+/// `c[m × n] (+)= a[m × k] · W`, with `W` read in place (f32) or widened block by block (f16).
+/// `scratch` holds the GEMM's packing panels and the widening block ([`split_scratch`]). `c`
+/// is row-major with row stride `ldc` (≥ n).
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_weight(
     a: &[f32],
@@ -33,8 +47,9 @@ pub fn matmul_weight(
     c: &mut [f32],
     ldc: usize,
     accumulate: bool,
-    widen: &mut [f32],
+    scratch: &mut [f32],
 ) -> Result<()> {
+    let (pack, widen) = split_scratch(scratch);
     let beta = if accumulate { 1.0 } else { 0.0 };
     let a = MatRef::row_major(a, m, k).ok_or(Error::Internal)?;
     match w.data {
@@ -47,7 +62,7 @@ pub fn matmul_weight(
             }
             .ok_or(Error::Internal)?;
             let mut cm = MatMut::new(c, m, n, ldc, 1).ok_or(Error::Internal)?;
-            gemm(1.0, a, b, beta, &mut cm)
+            gemm(1.0, a, b, beta, &mut cm, pack)
                 .then_some(())
                 .ok_or(Error::Internal)
         }
@@ -70,7 +85,7 @@ pub fn matmul_weight(
                 let b = MatRef::row_major(blk, k, cols).ok_or(Error::Internal)?;
                 let tail = c.get_mut(j0..).ok_or(Error::Internal)?;
                 let mut cm = MatMut::new(tail, m, cols, ldc, 1).ok_or(Error::Internal)?;
-                if !gemm(1.0, a, b, beta, &mut cm) {
+                if !gemm(1.0, a, b, beta, &mut cm, pack) {
                     return Err(Error::Internal);
                 }
                 j0 = j1;
@@ -107,7 +122,8 @@ pub fn add_bias(x: &mut [f32], n: usize, bias: &TensorView<'_>) -> Result<()> {
     Ok(())
 }
 
-/// `y = x Wᵀ + b` for a PyTorch `Linear` (facts §3.2 `mlp`): `x[rows × k]` → `y[rows × n]`.
+/// `y = x Wᵀ + b` for a PyTorch `Linear` (facts §3.2 `mlp`): `x[rows × k]` → `y[rows × n]`;
+/// `scratch` as for [`matmul_weight`].
 #[allow(clippy::too_many_arguments)]
 pub fn linear(
     x: &[f32],
@@ -117,9 +133,9 @@ pub fn linear(
     bias: &TensorView<'_>,
     n: usize,
     y: &mut [f32],
-    widen: &mut [f32],
+    scratch: &mut [f32],
 ) -> Result<()> {
     let layout = WeightLayout::NxK { col0: 0, ld: k };
-    matmul_weight(x, rows, k, weight, layout, n, y, n, false, widen)?;
+    matmul_weight(x, rows, k, weight, layout, n, y, n, false, scratch)?;
     add_bias(y, n, bias)
 }

@@ -1,13 +1,29 @@
-//! General matrix product `C ← α·A·B + β·C` on strided f32 views.
+//! General matrix product `C ← α·A·B + β·C` on strided f32 views, heap-free on every target.
 //!
-//! Two kernels behind one safe entry point:
-//! * without `std` (firmware): [`gemm_portable`], safe Rust, heap-free, row-blocked so that the
-//!   innermost loop runs over contiguous output columns;
-//! * with `std` (host): `matrixmultiply::sgemm` (packed, cache-blocked, AVX2/AVX-512 FMA picked
-//!   at run time). It takes raw pointers and allocates its packing buffers on the heap, so it is
-//!   a host-only choice. This is the second module allowed `unsafe` (after the C ABI): every
-//!   view is bounds-checked when it is built, and the call only passes pointers of checked views.
-#![cfg_attr(feature = "std", allow(unsafe_code))]
+//! One packed, cache-blocked algorithm (GotoBLAS order) behind one safe entry point, [`gemm`]:
+//! `B` is packed by blocks of `kc × nc` into slivers of `NR` columns, `A` (times α) by blocks
+//! of `mc × kc` into slivers of `MR` rows, and a micro-kernel ([`super::kernels`]) updates each
+//! `MR × NR` tile of `C` in registers. The packing buffers are the caller's: a `pack` slice of
+//! [`PACK_LEN`] floats, carved from the arena by the plan of every phase that runs products
+//! (with a shorter slice the blocks shrink to fit; below one tile's worth the product runs
+//! unpacked, [`gemm_reference`]).
+//!
+//! **Modes.** Every kernel sums each element in the same order: `β·c` (or `0` when `β = 0`),
+//! then one product `(α·a_ip)·b_pj` added per inner index `p`, in increasing `p`, whatever the
+//! blocking and the tile width.
+//! * [`Mode::Exact`] rounds every product and every sum (no FMA): the bits do not depend on the
+//!   kernel, the blocking nor the target. The no_std build uses it on every target, so the
+//!   firmware (Cortex-M4F/M7: the 4 × 4 scalar kernel), the no_std host build (x86-64: the
+//!   scalar kernel, or AVX2 / AVX-512F when the target enables them at compile time, without
+//!   FMA; aarch64: NEON without FMA) and [`gemm_reference`] agree bit for bit.
+//! * [`Mode::Fast`] uses fused multiply-adds where the kernel has them: the std build, with the
+//!   best kernel of the CPU looked up at run time (`is_x86_feature_detected!`: AVX-512F, else
+//!   AVX2 + FMA, else scalar on x86-64; NEON on aarch64; scalar elsewhere and under Miri).
+//!
+//! `unsafe` is confined to [`super::kernels`]; this module is safe Rust: every view is
+//! bounds-checked when it is built and every tile handed to a kernel is a checked slice.
+
+use super::kernels::{Kernel, MAX_TILE};
 
 /// A read-only strided matrix view: element (i, j) is `data[i·rs + j·cs]`.
 #[derive(Debug, Clone, Copy)]
@@ -103,95 +119,523 @@ impl<'a> MatMut<'a> {
     }
 }
 
-/// `c ← alpha·a·b + beta·c`; `false` (and nothing computed) when the shapes disagree.
-/// With `beta = 0`, `c` is overwritten (NaNs in it are not propagated).
-pub fn gemm(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: &mut MatMut<'_>) -> bool {
-    if a.cols != b.rows || a.rows != c.rows || b.cols != c.cols {
-        return false;
+/// Inner-dimension block (`kc`): rows of a packed `B` block, columns of a packed `A` block.
+pub const KC: usize = 128;
+/// Row block of `A` (`mc`), a multiple of every kernel's `MR`.
+pub const MC: usize = 96;
+/// Column block of `B` (`nc`), a multiple of every kernel's `NR`.
+pub const NC: usize = 256;
+/// Floats of the packing scratch [`gemm`] takes at full blocking: `KC · (MC + NC)`.
+pub const PACK_LEN: usize = KC * (MC + NC);
+/// Bytes of the packing scratch.
+pub const PACK_BYTES: usize = PACK_LEN * 4;
+
+/// Floats of packing scratch that give an `m × k × n` product the full blocking with every
+/// kernel (at most [`PACK_LEN`]): a plan whose products are small and known sizes it so.
+pub const fn pack_floats(m: usize, k: usize, n: usize) -> usize {
+    const fn clamp(x: usize, hi: usize) -> usize {
+        if x == 0 {
+            1
+        } else if x > hi {
+            hi
+        } else {
+            x
+        }
     }
-    if c.rows == 0 || c.cols == 0 {
-        return true;
-    }
-    if a.cols == 0 {
-        for i in 0..c.rows {
-            for j in 0..c.cols {
-                let x = &mut c.data[i * c.rs + j * c.cs];
-                *x = if beta == 0.0 { 0.0 } else { beta * *x };
+    // 24 and 32 are multiples of every kernel's MR and NR.
+    let mc = round_up(clamp(m, MC), 24);
+    let nc = round_up(clamp(n, NC), 32);
+    let mc = if mc > MC { MC } else { mc };
+    let nc = if nc > NC { NC } else { nc };
+    clamp(k, KC).saturating_mul(mc + nc)
+}
+
+/// Summation mode (see the module documentation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// No FMA, fixed order: identical bits on every kernel, blocking and target.
+    Exact,
+    /// Fused multiply-adds where the kernel has them (same order, one rounding per step).
+    Fast,
+}
+
+/// The mode of this build: [`Mode::Fast`] with `std`, [`Mode::Exact`] without.
+pub const MODE: Mode = if cfg!(feature = "std") {
+    Mode::Fast
+} else {
+    Mode::Exact
+};
+
+/// Block sizes of one product.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Blocking {
+    /// Inner-dimension block.
+    pub kc: usize,
+    /// Row block (a multiple of the kernel's `MR`).
+    pub mc: usize,
+    /// Column block (a multiple of the kernel's `NR`).
+    pub nc: usize,
+}
+
+const fn round_up(x: usize, to: usize) -> usize {
+    x.div_ceil(to).saturating_mul(to)
+}
+
+impl Blocking {
+    /// The largest blocking up to ([`KC`], [`MC`], [`NC`]) whose packed blocks fit in `len`
+    /// floats for an `m × k × n` product with `kernel`; `None` below one tile's worth
+    /// (`MR + NR` floats).
+    pub fn fit(len: usize, m: usize, k: usize, n: usize, kernel: Kernel) -> Option<Blocking> {
+        let (mr, nr) = (kernel.mr(), kernel.nr());
+        let mut b = Blocking {
+            kc: k.clamp(1, KC),
+            mc: round_up(m.clamp(1, MC), mr),
+            nc: round_up(n.clamp(1, NC), nr),
+        };
+        while b.floats() > len {
+            if b.nc > nr {
+                b.nc = round_up(b.nc / 2, nr);
+            } else if b.mc > mr {
+                b.mc = round_up(b.mc / 2, mr);
+            } else if b.kc > 1 {
+                b.kc /= 2;
+            } else {
+                return None;
             }
         }
+        Some(b)
+    }
+
+    /// Floats of packing scratch the blocking takes.
+    pub const fn floats(&self) -> usize {
+        self.kc.saturating_mul(self.mc.saturating_add(self.nc))
+    }
+}
+
+/// `c ← alpha·a·b + beta·c` in this build's [`MODE`] with the best available kernel, the
+/// packed blocks in `pack` (its contents on entry do not matter; [`PACK_LEN`] floats give the
+/// full blocking). `false` (and nothing computed) when the shapes disagree. With `beta = 0`,
+/// `c` is overwritten (NaNs in it are not propagated).
+pub fn gemm(
+    alpha: f32,
+    a: MatRef<'_>,
+    b: MatRef<'_>,
+    beta: f32,
+    c: &mut MatMut<'_>,
+    pack: &mut [f32],
+) -> bool {
+    let kernel = Kernel::detect();
+    let blocking = Blocking::fit(pack.len(), a.rows, a.cols, b.cols, kernel);
+    gemm_with(kernel, MODE, blocking, alpha, a, b, beta, c, pack)
+}
+
+/// [`gemm`] with the kernel, the mode and the blocking chosen by the caller (`None`: the
+/// unpacked [`gemm_reference`]). `false` when the shapes disagree, the kernel is not
+/// available, or `pack` is shorter than the blocking takes.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_with(
+    kernel: Kernel,
+    mode: Mode,
+    blocking: Option<Blocking>,
+    alpha: f32,
+    a: MatRef<'_>,
+    b: MatRef<'_>,
+    beta: f32,
+    c: &mut MatMut<'_>,
+    pack: &mut [f32],
+) -> bool {
+    if a.cols != b.rows || a.rows != c.rows || b.cols != c.cols || !kernel.available() {
+        return false;
+    }
+    let Some(bl) = blocking else {
+        gemm_reference(alpha, &a, &b, beta, c);
+        return true;
+    };
+    let (mr, nr) = (kernel.mr(), kernel.nr());
+    if bl.kc == 0 || bl.mc == 0 || bl.nc == 0 || bl.mc % mr != 0 || bl.nc % nr != 0 {
+        return false;
+    }
+    let Some((apack, rest)) = pack.split_at_mut_checked(bl.kc * bl.mc) else {
+        return false;
+    };
+    let Some(bpack) = rest.get_mut(..bl.kc * bl.nc) else {
+        return false;
+    };
+    scale(beta, c);
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    if m == 0 || n == 0 || k == 0 {
         return true;
     }
-    run(alpha, &a, &b, beta, c);
+    let fused = mode == Mode::Fast;
+    let mut jc = 0;
+    while jc < n {
+        let nc = bl.nc.min(n - jc);
+        let mut pc = 0;
+        while pc < k {
+            let kc = bl.kc.min(k - pc);
+            pack_b(&b, pc, kc, jc, nc, nr, bpack);
+            let mut ic = 0;
+            while ic < m {
+                let mc = bl.mc.min(m - ic);
+                pack_a(alpha, &a, ic, mc, pc, kc, mr, apack);
+                if !macro_tile(kernel, fused, kc, (ic, mc), (jc, nc), apack, bpack, c) {
+                    return false;
+                }
+                ic += mc;
+            }
+            pc += kc;
+        }
+        jc += nc;
+    }
     true
 }
 
-#[cfg(feature = "std")]
-fn run(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: &mut MatMut<'_>) {
-    // SAFETY: all three views were bounds-checked at construction (`fits`): every index
-    // i·rs + j·cs for i < rows, j < cols lies inside its slice, strides fit in isize, and `c`
-    // is borrowed mutably, so it aliases neither `a` nor `b`.
-    unsafe {
-        matrixmultiply::sgemm(
-            a.rows,
-            a.cols,
-            b.cols,
-            alpha,
-            a.data.as_ptr(),
-            a.rs as isize,
-            a.cs as isize,
-            b.data.as_ptr(),
-            b.rs as isize,
-            b.cs as isize,
-            beta,
-            c.data.as_mut_ptr(),
-            c.rs as isize,
-            c.cs as isize,
-        );
+/// `c ← beta·c`, or `0` when `beta = 0`.
+fn scale(beta: f32, c: &mut MatMut<'_>) {
+    if beta == 1.0 {
+        return;
     }
-}
-
-#[cfg(not(feature = "std"))]
-fn run(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: &mut MatMut<'_>) {
-    gemm_portable(alpha, a, b, beta, c);
-}
-
-/// The heap-free kernel: `c ← alpha·a·b + beta·c` for views whose shapes agree (checked by
-/// [`gemm`]). Blocks of `KB` inner indices keep a panel of `b` in cache while each row of `c`
-/// is updated column-contiguously.
-pub fn gemm_portable(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: &mut MatMut<'_>) {
-    const KB: usize = 64;
     for i in 0..c.rows {
         for j in 0..c.cols {
             let x = &mut c.data[i * c.rs + j * c.cs];
             *x = if beta == 0.0 { 0.0 } else { beta * *x };
         }
     }
-    let mut p0 = 0;
-    while p0 < a.cols {
-        let p1 = (p0 + KB).min(a.cols);
-        for i in 0..c.rows {
-            for p in p0..p1 {
-                let av = alpha * a.data[i * a.rs + p * a.cs];
-                if av == 0.0 {
-                    continue;
-                }
-                for j in 0..c.cols {
-                    c.data[i * c.rs + j * c.cs] += av * b.data[p * b.rs + j * b.cs];
+}
+
+/// Packs `b[pc..pc+kc, jc..jc+nc]` into slivers of `nr` columns (`kc · nr` floats each, step
+/// by step), zero-padding the last sliver.
+fn pack_b(b: &MatRef<'_>, pc: usize, kc: usize, jc: usize, nc: usize, nr: usize, out: &mut [f32]) {
+    for (q, sliver) in out
+        .chunks_exact_mut(kc * nr)
+        .take(nc.div_ceil(nr))
+        .enumerate()
+    {
+        let j0 = jc + q * nr;
+        let w = nr.min(jc + nc - j0);
+        for (p, dst) in sliver.chunks_exact_mut(nr).enumerate() {
+            let row = (pc + p) * b.rs;
+            if b.cs == 1 {
+                dst[..w].copy_from_slice(&b.data[row + j0..row + j0 + w]);
+            } else {
+                for (jj, d) in dst[..w].iter_mut().enumerate() {
+                    *d = b.data[row + (j0 + jj) * b.cs];
                 }
             }
+            dst[w..].fill(0.0);
         }
-        p0 = p1;
+    }
+}
+
+/// Packs `alpha · a[ic..ic+mc, pc..pc+kc]` into slivers of `mr` rows (`kc · mr` floats each,
+/// step by step), zero-padding the last sliver.
+#[allow(clippy::too_many_arguments)]
+fn pack_a(
+    alpha: f32,
+    a: &MatRef<'_>,
+    ic: usize,
+    mc: usize,
+    pc: usize,
+    kc: usize,
+    mr: usize,
+    out: &mut [f32],
+) {
+    for (r, sliver) in out
+        .chunks_exact_mut(kc * mr)
+        .take(mc.div_ceil(mr))
+        .enumerate()
+    {
+        let i0 = ic + r * mr;
+        let h = mr.min(ic + mc - i0);
+        for ii in 0..h {
+            let base = (i0 + ii) * a.rs + pc * a.cs;
+            for (p, d) in sliver.iter_mut().skip(ii).step_by(mr).enumerate() {
+                *d = alpha * a.data[base + p * a.cs];
+            }
+        }
+        for ii in h..mr {
+            for d in sliver.iter_mut().skip(ii).step_by(mr) {
+                *d = 0.0;
+            }
+        }
+    }
+}
+
+/// Runs the kernel over every tile of the packed blocks: rows `ic..ic+mc`, columns
+/// `jc..jc+nc` of `c`. Full tiles of a row-contiguous `c` are updated in place, the others
+/// through a local tile.
+#[allow(clippy::too_many_arguments)]
+fn macro_tile(
+    kernel: Kernel,
+    fused: bool,
+    kc: usize,
+    (ic, mc): (usize, usize),
+    (jc, nc): (usize, usize),
+    apack: &[f32],
+    bpack: &[f32],
+    c: &mut MatMut<'_>,
+) -> bool {
+    let (mr, nr) = (kernel.mr(), kernel.nr());
+    let mut tile = [0.0f32; MAX_TILE];
+    for (q, bs) in bpack
+        .chunks_exact(kc * nr)
+        .take(nc.div_ceil(nr))
+        .enumerate()
+    {
+        let j0 = jc + q * nr;
+        let w = nr.min(jc + nc - j0);
+        for (r, as_) in apack
+            .chunks_exact(kc * mr)
+            .take(mc.div_ceil(mr))
+            .enumerate()
+        {
+            let i0 = ic + r * mr;
+            let h = mr.min(ic + mc - i0);
+            let ok = if h == mr && w == nr && c.cs == 1 {
+                let off = i0 * c.rs + j0;
+                let ld = c.rs;
+                kernel.run(fused, kc, as_, bs, &mut c.data[off..], ld)
+            } else {
+                for ii in 0..mr {
+                    for jj in 0..nr {
+                        tile[ii * nr + jj] = if ii < h && jj < w {
+                            c.data[(i0 + ii) * c.rs + (j0 + jj) * c.cs]
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+                let ok = kernel.run(fused, kc, as_, bs, &mut tile, nr);
+                for ii in 0..h {
+                    for jj in 0..w {
+                        c.data[(i0 + ii) * c.rs + (j0 + jj) * c.cs] = tile[ii * nr + jj];
+                    }
+                }
+                ok
+            };
+            if !ok {
+                return false;
+            }
+        }
+    }
+    true
+}
+
+/// The unpacked product in the exact order (the definition [`Mode::Exact`] matches bit for
+/// bit): `c ← beta·c` (`0` when `beta = 0`), then `c_ij += (alpha·a_ip)·b_pj` for increasing
+/// `p`. For views whose shapes agree (checked by [`gemm_with`]); used when the packing scratch
+/// is shorter than one tile.
+pub fn gemm_reference(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: &mut MatMut<'_>) {
+    scale(beta, c);
+    for i in 0..c.rows {
+        for p in 0..a.cols {
+            let av = alpha * a.data[i * a.rs + p * a.cs];
+            for j in 0..c.cols {
+                c.data[i * c.rs + j * c.cs] += av * b.data[p * b.rs + j * b.cs];
+            }
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
+    extern crate std;
+
     use super::*;
 
+    /// Deterministic values in about [-3, 3], some exactly zero.
+    fn values(len: usize, seed: usize) -> [f32; 4096] {
+        let mut out = [0.0f32; 4096];
+        for (i, x) in out.iter_mut().take(len).enumerate() {
+            let h = (i.wrapping_mul(2_654_435_761) ^ seed.wrapping_mul(40_503)) % 1009;
+            *x = if h % 13 == 0 {
+                0.0
+            } else {
+                (h as f32 - 504.0) / 167.0
+            };
+        }
+        out
+    }
+
+    /// One product case: `a` (m × k) and `b` (k × n) with their own layouts, into a strided `c`.
+    struct Case {
+        m: usize,
+        k: usize,
+        n: usize,
+        /// `a` stored transposed (k × m, viewed through `MatRef::t`).
+        at: bool,
+        /// `b` stored transposed (n × k, viewed through `MatRef::t`).
+        bt: bool,
+        /// Extra row stride of `c` (padding columns).
+        pad: usize,
+        /// `c` column-major (column stride `m + pad`).
+        c_cols: bool,
+    }
+
+    const CASES: [Case; 8] = [
+        Case {
+            m: 1,
+            k: 1,
+            n: 1,
+            at: false,
+            bt: false,
+            pad: 0,
+            c_cols: false,
+        },
+        Case {
+            m: 7,
+            k: 130,
+            n: 9,
+            at: false,
+            bt: false,
+            pad: 0,
+            c_cols: false,
+        },
+        Case {
+            m: 7,
+            k: 130,
+            n: 9,
+            at: false,
+            bt: true,
+            pad: 3,
+            c_cols: false,
+        },
+        Case {
+            m: 33,
+            k: 65,
+            n: 17,
+            at: false,
+            bt: false,
+            pad: 0,
+            c_cols: false,
+        },
+        Case {
+            m: 33,
+            k: 65,
+            n: 17,
+            at: true,
+            bt: true,
+            pad: 2,
+            c_cols: false,
+        },
+        Case {
+            m: 33,
+            k: 65,
+            n: 17,
+            at: true,
+            bt: false,
+            pad: 1,
+            c_cols: true,
+        },
+        Case {
+            m: 3,
+            k: 0,
+            n: 5,
+            at: false,
+            bt: false,
+            pad: 0,
+            c_cols: false,
+        },
+        Case {
+            m: 40,
+            k: 3,
+            n: 70,
+            at: false,
+            bt: true,
+            pad: 0,
+            c_cols: false,
+        },
+    ];
+
+    /// Runs `f(a, b, c)` for the case's views, `c` starting at `c0`; returns `c`'s storage.
+    fn with_views(
+        case: &Case,
+        c0: &[f32],
+        f: impl FnOnce(MatRef<'_>, MatRef<'_>, &mut MatMut<'_>),
+    ) -> [f32; 4096] {
+        let (m, k, n) = (case.m, case.k, case.n);
+        let a = values(m * k, 1);
+        let b = values(k * n, 2);
+        let av = if case.at {
+            MatRef::row_major(&a, k, m).unwrap().t()
+        } else {
+            MatRef::row_major(&a, m, k).unwrap()
+        };
+        let bv = if case.bt {
+            MatRef::row_major(&b, n, k).unwrap().t()
+        } else {
+            MatRef::row_major(&b, k, n).unwrap()
+        };
+        let mut c = [0.0f32; 4096];
+        c[..c0.len()].copy_from_slice(c0);
+        let mut cv = if case.c_cols {
+            MatMut::new(&mut c, m, n, 1, m + case.pad).unwrap()
+        } else {
+            MatMut::new(&mut c, m, n, n + case.pad, 1).unwrap()
+        };
+        f(av, bv, &mut cv);
+        c
+    }
+
+    /// (i, j) of the case's `c` storage.
+    fn c_index(case: &Case, i: usize, j: usize) -> usize {
+        if case.c_cols {
+            i + j * (case.m + case.pad)
+        } else {
+            i * (case.n + case.pad) + j
+        }
+    }
+
+    /// The naive triple loop in f64 against `got`, for alpha = 1.5, beta = 0.5 on `c0`.
+    fn check_naive(case: &Case, c0: &[f32], got: &[f32], name: &str) {
+        let (m, k, n) = (case.m, case.k, case.n);
+        let a = values(m * k, 1);
+        let b = values(k * n, 2);
+        for i in 0..m {
+            for j in 0..n {
+                let mut dot = 0.0f64;
+                let mut mag = 0.0f64;
+                for p in 0..k {
+                    let x = if case.at { a[p * m + i] } else { a[i * k + p] } as f64;
+                    let y = if case.bt { b[j * k + p] } else { b[p * n + j] } as f64;
+                    dot += x * y;
+                    mag += (x * y).abs();
+                }
+                let idx = c_index(case, i, j);
+                let want = 1.5 * dot + 0.5 * c0[idx] as f64;
+                let g = got[idx] as f64;
+                assert!(
+                    (g - want).abs() <= 1e-5 * (mag + 1.0),
+                    "{name} {m}×{k}×{n} at ({i}, {j}): {g} against the naive {want}"
+                );
+            }
+        }
+        // Padding outside the view is untouched.
+        let rows = if case.c_cols {
+            case.m + case.pad
+        } else {
+            case.n + case.pad
+        };
+        let outer = if case.c_cols { n } else { m };
+        for o in 0..outer {
+            for x in 0..rows {
+                let inside = if case.c_cols { x < m } else { x < n };
+                if !inside {
+                    assert_eq!(
+                        got[o * rows + x],
+                        c0[o * rows + x],
+                        "{name}: padding written"
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
-    fn small_product_with_transpose_and_strides() {
+    fn shapes_are_checked() {
         let a = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]; // 2×3
         let w = [1.0, 0.0, 1.0, 0.0, 1.0, 1.0]; // 2×3, used transposed (3×2)
+        let mut pack = [0.0f32; 64];
         let mut c = [10.0; 4];
         let ok = gemm(
             1.0,
@@ -199,6 +643,7 @@ mod tests {
             MatRef::row_major(&w, 2, 3).unwrap().t(),
             1.0,
             &mut MatMut::row_major(&mut c, 2, 2).unwrap(),
+            &mut pack,
         );
         assert!(ok);
         assert_eq!(c, [14.0, 15.0, 20.0, 21.0]);
@@ -210,52 +655,128 @@ mod tests {
             MatRef::row_major(&w, 2, 3).unwrap(),
             0.0,
             &mut MatMut::row_major(&mut c2, 2, 2).unwrap(),
+            &mut pack,
         );
         assert!(!bad);
     }
 
     #[test]
-    fn portable_kernel_matches_the_entry_point() {
-        let (m, k, n) = (7, 130, 9);
-        let a: [f32; 7 * 130] = core::array::from_fn(|i| ((i * 37 % 101) as f32 - 50.0) / 17.0);
-        let b: [f32; 130 * 9] = core::array::from_fn(|i| ((i * 53 % 97) as f32 - 48.0) / 13.0);
-        let mut c1 = [0.5f32; 7 * 9];
-        let mut c2 = c1;
-        let av = MatRef::row_major(&a, m, k).unwrap();
-        let bv = MatRef::row_major(&b, k, n).unwrap();
-        assert!(gemm(
-            2.0,
-            av,
-            bv,
-            1.0,
-            &mut MatMut::row_major(&mut c1, m, n).unwrap()
-        ));
-        gemm_portable(
-            2.0,
-            &av,
-            &bv,
-            1.0,
-            &mut MatMut::row_major(&mut c2, m, n).unwrap(),
-        );
-        for (x, y) in c1.iter().zip(&c2) {
-            assert!((x - y).abs() <= 1e-4 * y.abs().max(1.0), "{x} vs {y}");
-        }
-        // Both against a naive triple loop in f64 (without `std` the entry point is the
-        // portable kernel, so the comparison above is with itself).
-        for i in 0..m {
-            for j in 0..n {
-                let dot: f64 = (0..k)
-                    .map(|p| a[i * k + p] as f64 * b[p * n + j] as f64)
-                    .sum();
-                let want = 2.0 * dot + 0.5;
-                for (name, c) in [("entry point", &c1), ("portable kernel", &c2)] {
-                    let got = c[i * n + j] as f64;
-                    assert!(
-                        (got - want).abs() <= 1e-5 * want.abs().max(1.0),
-                        "{name} at ({i}, {j}): {got} against the naive {want}"
-                    );
+    fn every_kernel_matches_the_naive_product() {
+        let mut pack = [0.0f32; 8192];
+        for kernel in Kernel::ALL {
+            if !kernel.available() {
+                std::println!("gemm: kernel {kernel:?} skipped (not available on this CPU)");
+                continue;
+            }
+            for mode in [Mode::Exact, Mode::Fast] {
+                for case in &CASES {
+                    let c0 = values(4096, 3);
+                    let bl = Blocking::fit(pack.len(), case.m, case.k, case.n, kernel);
+                    let got = with_views(case, &c0, |a, b, c| {
+                        assert!(gemm_with(kernel, mode, bl, 1.5, a, b, 0.5, c, &mut pack));
+                    });
+                    check_naive(case, &c0, &got, &std::format!("{kernel:?} {mode:?}"));
                 }
             }
         }
+    }
+
+    #[test]
+    fn exact_mode_bits_do_not_depend_on_kernel_or_blocking() {
+        let mut pack = [0.0f32; 8192];
+        for case in &CASES {
+            let c0 = values(4096, 4);
+            let reference = with_views(case, &c0, |a, b, c| {
+                assert!(gemm_with(
+                    Kernel::Scalar,
+                    Mode::Exact,
+                    None,
+                    1.5,
+                    a,
+                    b,
+                    0.5,
+                    c,
+                    &mut []
+                ));
+            });
+            for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+                let (mr, nr) = (kernel.mr(), kernel.nr());
+                let blockings = [
+                    Blocking::fit(pack.len(), case.m, case.k, case.n, kernel).unwrap(),
+                    Blocking {
+                        kc: 1,
+                        mc: mr,
+                        nc: nr,
+                    },
+                    Blocking {
+                        kc: 7,
+                        mc: 2 * mr,
+                        nc: 3 * nr,
+                    },
+                    Blocking {
+                        kc: 64,
+                        mc: mr,
+                        nc: 4 * nr,
+                    },
+                ];
+                for bl in blockings {
+                    let got = with_views(case, &c0, |a, b, c| {
+                        assert!(gemm_with(
+                            kernel,
+                            Mode::Exact,
+                            Some(bl),
+                            1.5,
+                            a,
+                            b,
+                            0.5,
+                            c,
+                            &mut pack
+                        ));
+                    });
+                    for (x, y) in got.iter().zip(&reference) {
+                        assert_eq!(x.to_bits(), y.to_bits(), "{kernel:?} {bl:?}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn beta_zero_overwrites_and_short_scratch_still_computes() {
+        let a = [1.0f32, 2.0, 3.0, 4.0];
+        let b = [1.0f32, 0.0, 0.0, 1.0];
+        for len in [0usize, 3, 8, 64] {
+            let mut pack = [0.0f32; 64];
+            let mut c = [f32::NAN; 4];
+            assert!(gemm(
+                1.0,
+                MatRef::row_major(&a, 2, 2).unwrap(),
+                MatRef::row_major(&b, 2, 2).unwrap(),
+                0.0,
+                &mut MatMut::row_major(&mut c, 2, 2).unwrap(),
+                &mut pack[..len],
+            ));
+            assert_eq!(c, a, "scratch of {len}");
+        }
+        // Zero-sized dimensions: nothing to do, or c scaled when k = 0.
+        let mut c = [2.0f32; 4];
+        assert!(gemm(
+            3.0,
+            MatRef::new(&a, 2, 0, 0, 1).unwrap(),
+            MatRef::new(&b, 0, 2, 2, 1).unwrap(),
+            0.5,
+            &mut MatMut::row_major(&mut c, 2, 2).unwrap(),
+            &mut [0.0; 64],
+        ));
+        assert_eq!(c, [1.0; 4]);
+        assert!(gemm(
+            1.0,
+            MatRef::new(&a, 0, 2, 2, 1).unwrap(),
+            MatRef::row_major(&b, 2, 2).unwrap(),
+            0.0,
+            &mut MatMut::new(&mut c, 0, 2, 2, 1).unwrap(),
+            &mut [0.0; 64],
+        ));
+        assert_eq!(c, [1.0; 4]);
     }
 }

@@ -2,5 +2,6 @@
 
 pub mod dense;
 pub mod gemm;
+pub mod kernels;
 
-pub use gemm::{MatMut, MatRef, gemm};
+pub use gemm::{MatMut, MatRef, PACK_LEN, gemm, pack_floats};

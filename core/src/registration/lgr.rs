@@ -183,6 +183,7 @@ pub fn register<'w>(
     let verify_aux = carver.take::<u32>(elems(19, 4)?)?;
     let verify_ref = carver.take::<Point>(elems(20, size_of::<Point>())?)?;
     let verify_src = carver.take::<Point>(elems(21, size_of::<Point>())?)?;
+    let pack = carver.take::<f32>(elems(22, 4)?)?;
     let capacity = corr_scores.len();
 
     let masks: &mut [bool] =
@@ -204,7 +205,7 @@ pub fn register<'w>(
     {
         gather(&clouds[0], rp, c, ref_feats, ref_valid)?;
         gather(&clouds[1], sp, c, src_feats, src_valid)?;
-        patch_scores(ref_feats, src_feats, k, c, scores)?;
+        patch_scores(ref_feats, src_feats, k, c, scores, pack)?;
         observe(Observed::Scores { pair: p, scores });
         let problem = OtProblem {
             scores,

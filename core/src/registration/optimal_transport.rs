@@ -136,19 +136,21 @@ pub fn alpha(weights: &Weights<'_>) -> Result<f32> {
 
 /// C = F_ref F_srcᵀ / sqrt(c) for the gathered patch features `ref_feats`, `src_feats`
 /// (K × c each, row-major; padded slots hold zero rows) into `out` (K × K), facts §5.4, §8
-/// item 29. The division follows the product, as in the original.
+/// item 29. The division follows the product, as in the original. `pack` is the GEMM's
+/// packing scratch.
 pub fn patch_scores(
     ref_feats: &[f32],
     src_feats: &[f32],
     k: usize,
     c: usize,
     out: &mut [f32],
+    pack: &mut [f32],
 ) -> Result<()> {
     let a = MatRef::row_major(ref_feats, k, c).ok_or(Error::Internal)?;
     let b = MatRef::row_major(src_feats, k, c).ok_or(Error::Internal)?;
     let out = out.get_mut(..k * k).ok_or(Error::Internal)?;
     let mut m = MatMut::row_major(out, k, k).ok_or(Error::Internal)?;
-    if !gemm(1.0, a, b.t(), 0.0, &mut m) {
+    if !gemm(1.0, a, b.t(), 0.0, &mut m, pack) {
         return Err(Error::Internal);
     }
     let scale = libm::sqrtf(c as f32);

@@ -8,6 +8,7 @@ use crate::arena::size::prod;
 use crate::arena::{Capacity, Region};
 use crate::config::ModelConfig;
 use crate::input::Point;
+use crate::linalg::pack_floats;
 use crate::registration::optimal_transport::VECTORS;
 
 const F32: usize = 4;
@@ -39,7 +40,7 @@ pub const fn verification(c: &ModelConfig, cap: &Capacity) -> usize {
 }
 
 /// Number of registration regions ([`region`] is `Some` below it).
-pub const REGIONS: usize = 22;
+pub const REGIONS: usize = 23;
 
 /// The `i`-th registration region, or `None` past the last. Order is the order
 /// [`crate::registration::register`] takes them in.
@@ -74,6 +75,10 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
         ("registration.verify_aux", prod(&[verify, U32])),
         ("registration.verify_ref_points", prod(&[verify, POINT])),
         ("registration.verify_src_points", prod(&[verify, POINT])),
+        (
+            "registration.gemm_pack",
+            prod(&[pack_floats(k, width, k), F32]),
+        ),
     ];
     crate::arena::listed(&list, i)
 }

@@ -4,6 +4,7 @@ use crate::arena::size::prod;
 use crate::arena::{Capacity, Region};
 use crate::backbone::plan::WIDEN_COLS;
 use crate::config::ModelConfig;
+use crate::linalg::dense::scratch_floats;
 
 const F32: usize = 4;
 
@@ -34,7 +35,10 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
         (
             "skeleton.widen",
             if on {
-                prod(&[WIDEN_COLS, max(ch, max(h1, h2)), F32])
+                prod(&[
+                    scratch_floats(prod(&[WIDEN_COLS, max(ch, max(h1, h2))])),
+                    F32,
+                ])
             } else {
                 0
             },

@@ -5,7 +5,7 @@ use crate::arena::{Capacity, Carver};
 use crate::config::ModelConfig;
 use crate::error::{CloudId, Error, Result};
 use crate::input::Point;
-use crate::linalg::dense::linear;
+use crate::linalg::dense::{linear, split_scratch};
 use crate::linalg::{MatMut, MatRef, gemm};
 use crate::nn::{layer_norm, relu, softmax_strided};
 use crate::skeleton::params::SemWeights;
@@ -96,13 +96,13 @@ pub fn extract<'w>(
         let pflat: &[f32] = bytemuck::cast_slice(cloud.points);
         let pm = MatRef::row_major(pflat, n, 3).ok_or(Error::Internal)?;
         let mut sm = MatMut::row_major(pts, ns, 3).ok_or(Error::Internal)?;
-        gemm(1.0, wt, pm, 0.0, &mut sm)
+        gemm(1.0, wt, pm, 0.0, &mut sm, split_scratch(widen).0)
             .then_some(())
             .ok_or(Error::Internal)?;
         // F̂_s = Wᵀ F̂.
         let fm = MatRef::row_major(cloud.feats, n, c).ok_or(Error::Internal)?;
         let mut fsm = MatMut::row_major(fs, ns, c).ok_or(Error::Internal)?;
-        gemm(1.0, wt, fm, 0.0, &mut fsm)
+        gemm(1.0, wt, fm, 0.0, &mut fsm, split_scratch(widen).0)
             .then_some(())
             .ok_or(Error::Internal)?;
         // D_i = min_j ‖p̂_i − s_j‖, R = Wᵀ D (≥ 0: W and D are).
@@ -116,7 +116,7 @@ pub fn extract<'w>(
         }
         let dm = MatRef::row_major(&dist[..n], n, 1).ok_or(Error::Internal)?;
         let mut rm = MatMut::row_major(rad, ns, 1).ok_or(Error::Internal)?;
-        gemm(1.0, wt, dm, 0.0, &mut rm)
+        gemm(1.0, wt, dm, 0.0, &mut rm, split_scratch(widen).0)
             .then_some(())
             .ok_or(Error::Internal)?;
         let wb: &'w [f32] = wb;

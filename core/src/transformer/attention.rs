@@ -11,7 +11,7 @@
 //! scores are `CROSS_BLOCK × H × L`.
 
 use crate::error::{Error, Result};
-use crate::linalg::dense::linear;
+use crate::linalg::dense::{linear, split_scratch};
 use crate::linalg::{MatMut, MatRef, gemm};
 use crate::model::layers::Linear;
 use crate::nn::{axpy, layer_norm, relu, softmax_fast};
@@ -184,6 +184,7 @@ fn fold_block(
     b0: usize,
     rows: usize,
     out: &mut [f32],
+    pack: &mut [f32],
 ) -> Result<()> {
     let (d, dh, heads) = (dims.d, dims.dh(), dims.heads);
     for h in 0..heads {
@@ -193,7 +194,7 @@ fn fold_block(
         let wh = MatRef::new(wh, dh, d, d, 1).ok_or(Error::Internal)?;
         let o = out.get_mut(h * d..).ok_or(Error::Internal)?;
         let mut o = MatMut::new(o, rows, d, heads * d, 1).ok_or(Error::Internal)?;
-        gemm_into(qh, wh, 0.0, &mut o)?;
+        gemm_into(qh, wh, 0.0, &mut o, pack)?;
     }
     Ok(())
 }
@@ -245,7 +246,7 @@ pub fn self_layer(
             let am = MatRef::row_major(a, d, d).ok_or(Error::Internal)?;
             let wm = MatRef::row_major(ws, d, d).ok_or(Error::Internal)?;
             let mut cm = MatMut::row_major(c_buf, d, d).ok_or(Error::Internal)?;
-            if !gemm(1.0, wm, am, 0.0, &mut cm) {
+            if !gemm(1.0, wm, am, 0.0, &mut cm, split_scratch(&mut *b.widen).0) {
                 return Err(Error::Internal);
             }
             let pe = geo.rho_pe.get(..l * d).ok_or(Error::Internal)?;
@@ -311,6 +312,7 @@ pub fn self_layer(
         skel_basis: &mut *b.skel_basis,
         dist_fold: &mut *b.dist_fold,
         dist_row: &mut *b.dist_row,
+        pack: split_scratch(&mut *b.widen).0,
     };
     self_rows(&rows, geo, emb, &mut rb)?;
     output_block(layer, dims, l, &b.attn[..l * d], x, b.z, b.hidden, b.widen)
@@ -380,6 +382,8 @@ struct RowBuffers<'b> {
     dist_fold: &'b mut [f32],
     /// Scalar distance tables of one row.
     dist_row: &'b mut [f32],
+    /// Packing panels of the row products.
+    pack: &'b mut [f32],
 }
 
 /// The query-row loop of [`self_layer`], compiled for the host's widest vector unit (the
@@ -406,9 +410,15 @@ fn self_rows(
     self_rows_generic(r, geo, emb, b)
 }
 
-/// `c[rows × cols] (+)= a·b` as a checked [`gemm`].
-fn gemm_into(a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: &mut MatMut<'_>) -> Result<()> {
-    gemm(1.0, a, b, beta, c)
+/// `c[rows × cols] (+)= a·b` as a checked [`gemm`] (packing panels in `pack`).
+fn gemm_into(
+    a: MatRef<'_>,
+    b: MatRef<'_>,
+    beta: f32,
+    c: &mut MatMut<'_>,
+    pack: &mut [f32],
+) -> Result<()> {
+    gemm(1.0, a, b, beta, c, pack)
         .then_some(())
         .ok_or(Error::Internal)
 }
@@ -429,6 +439,7 @@ fn self_rows_generic(
     let dh = r.dims.dh();
     let l = r.l;
     let hd = heads * d;
+    let pack = &mut *b.pack;
     let (up_block, us) = b.fold.split_at_mut(CROSS_BLOCK * hd);
     let (scores, rest) = b.scores.split_at_mut(l * heads);
     let key_scores = &mut rest[..CROSS_BLOCK * l * heads];
@@ -445,9 +456,9 @@ fn self_rows_generic(
                 .t();
             let mut c = MatMut::new(&mut key_scores[h * l..], rows, l, heads * l, 1)
                 .ok_or(Error::Internal)?;
-            gemm_into(qh, kh, 0.0, &mut c)?;
+            gemm_into(qh, kh, 0.0, &mut c, pack)?;
         }
-        fold_block(r.q, r.wp, r.dims, b0, rows, up_block)?;
+        fold_block(r.q, r.wp, r.dims, b0, rows, up_block, pack)?;
         if let Some(lr) = &r.dist {
             // v_h = C_d up_h for the block: the distance term's scalar tables (tables.rs).
             let rh = rows * heads;
@@ -456,12 +467,12 @@ fn self_rows_generic(
             let nodes = MatRef::row_major(lr.nodes, m, d).ok_or(Error::Internal)?;
             let v = b.dist_fold.get_mut(..rh * m).ok_or(Error::Internal)?;
             let mut v = MatMut::row_major(v, rh, m).ok_or(Error::Internal)?;
-            gemm_into(u, nodes.t(), 0.0, &mut v)?;
+            gemm_into(u, nodes.t(), 0.0, &mut v, pack)?;
         }
         if let (Some(sp), Some(ws)) = (&r.separable, r.ws) {
             // Distance terms z_h·PE(ρ_j) and the queries' scalar angle tables, per block.
-            fold_block(r.q, ws, r.dims, b0, rows, b.skel_fold)?;
-            fold_block(r.q, sp.composite, r.dims, b0, rows, b.skel_z)?;
+            fold_block(r.q, ws, r.dims, b0, rows, b.skel_fold, pack)?;
+            fold_block(r.q, sp.composite, r.dims, b0, rows, b.skel_z, pack)?;
             for row in 0..rows {
                 let i = b0 + row;
                 let pe_i = &sp.pe[i * d..(i + 1) * d];
@@ -481,15 +492,15 @@ fn self_rows_generic(
                     let nodes = MatRef::row_major(lr.nodes, m, d).ok_or(Error::Internal)?;
                     let zb = b.skel_basis.get_mut(..rh * m).ok_or(Error::Internal)?;
                     let mut zm = MatMut::row_major(zb, rh, m).ok_or(Error::Internal)?;
-                    gemm_into(z, nodes.t(), 0.0, &mut zm)?;
+                    gemm_into(z, nodes.t(), 0.0, &mut zm, pack)?;
                     let zb =
                         MatRef::row_major(&b.skel_basis[..rh * m], rh, m).ok_or(Error::Internal)?;
                     let phi = MatRef::row_major(lr.phi, l, m).ok_or(Error::Internal)?;
-                    gemm_into(zb, phi.t(), 1.0, &mut c)?;
+                    gemm_into(zb, phi.t(), 1.0, &mut c, pack)?;
                 }
                 None => {
                     let pe_t = MatRef::row_major(sp.pe, l, d).ok_or(Error::Internal)?.t();
-                    gemm_into(z, pe_t, 1.0, &mut c)?;
+                    gemm_into(z, pe_t, 1.0, &mut c, pack)?;
                 }
             }
             match &sp.angle {
@@ -501,7 +512,7 @@ fn self_rows_generic(
                     let nodes = MatRef::row_major(lr.nodes, m, d).ok_or(Error::Internal)?;
                     let ub = b.skel_basis.get_mut(..rh * m).ok_or(Error::Internal)?;
                     let mut um = MatMut::row_major(ub, rh, m).ok_or(Error::Internal)?;
-                    gemm_into(u, nodes.t(), 0.0, &mut um)?;
+                    gemm_into(u, nodes.t(), 0.0, &mut um, pack)?;
                     let phi = MatRef::row_major(lr.phi, n_a, m).ok_or(Error::Internal)?;
                     for h in 0..heads {
                         let uh = MatRef::new(&b.skel_basis[h * m..], rows, m, heads * m, 1)
@@ -509,7 +520,7 @@ fn self_rows_generic(
                         let mut f =
                             MatMut::new(&mut b.skel_tables[h..], rows, n_a, n_a * heads, heads)
                                 .ok_or(Error::Internal)?;
-                        gemm_into(uh, phi.t(), 0.0, &mut f)?;
+                        gemm_into(uh, phi.t(), 0.0, &mut f, pack)?;
                     }
                 }
                 None => {
@@ -522,7 +533,7 @@ fn self_rows_generic(
                         let mut f =
                             MatMut::new(&mut b.skel_tables[h..], rows, n_a, n_a * heads, heads)
                                 .ok_or(Error::Internal)?;
-                        gemm_into(u, table, 0.0, &mut f)?;
+                        gemm_into(u, table, 0.0, &mut f, pack)?;
                     }
                 }
             }
@@ -590,7 +601,7 @@ fn self_rows_generic(
             let vh = MatRef::new(&r.v[h * dh..], l, dh, d, 1).ok_or(Error::Internal)?;
             let mut o = MatMut::new(&mut b.attn[b0 * d + h * dh..], rows, dh, d, 1)
                 .ok_or(Error::Internal)?;
-            gemm_into(p, vh, 0.0, &mut o)?;
+            gemm_into(p, vh, 0.0, &mut o, pack)?;
         }
         if let (Some(sp), Some(ep)) = (&r.separable, b.e_prime.as_deref_mut()) {
             // E′ of the block: the histograms times the angle table, then the distance part
@@ -606,7 +617,7 @@ fn self_rows_generic(
                             .ok_or(Error::Internal)?;
                         let w = b.skel_basis.get_mut(h * m..).ok_or(Error::Internal)?;
                         let mut w = MatMut::new(w, rows, m, heads * m, 1).ok_or(Error::Internal)?;
-                        gemm_into(hist, phi, 0.0, &mut w)?;
+                        gemm_into(hist, phi, 0.0, &mut w, pack)?;
                     }
                     for h in 0..heads {
                         let w = MatRef::new(&b.skel_basis[h * m..], rows, m, heads * m, 1)
@@ -615,7 +626,7 @@ fn self_rows_generic(
                             MatRef::new(&lr.nodes[h * dh..], m, dh, d, 1).ok_or(Error::Internal)?;
                         let mut out = MatMut::new(&mut ep[b0 * d + h * dh..], rows, dh, d, 1)
                             .ok_or(Error::Internal)?;
-                        gemm_into(w, ch, 0.0, &mut out)?;
+                        gemm_into(w, ch, 0.0, &mut out, pack)?;
                     }
                 }
                 None => {
@@ -626,7 +637,7 @@ fn self_rows_generic(
                             .ok_or(Error::Internal)?;
                         let mut out = MatMut::new(&mut ep[b0 * d + h * dh..], rows, dh, d, 1)
                             .ok_or(Error::Internal)?;
-                        gemm_into(hist, th, 0.0, &mut out)?;
+                        gemm_into(hist, th, 0.0, &mut out, pack)?;
                     }
                 }
             }
@@ -639,15 +650,15 @@ fn self_rows_generic(
                     let phi = MatRef::row_major(lr.phi, l, m).ok_or(Error::Internal)?;
                     let pb = b.skel_basis.get_mut(..rh * m).ok_or(Error::Internal)?;
                     let mut pm = MatMut::row_major(pb, rh, m).ok_or(Error::Internal)?;
-                    gemm_into(p, phi, 0.0, &mut pm)?;
+                    gemm_into(p, phi, 0.0, &mut pm, pack)?;
                     let pb =
                         MatRef::row_major(&b.skel_basis[..rh * m], rh, m).ok_or(Error::Internal)?;
                     let nodes = MatRef::row_major(lr.nodes, m, d).ok_or(Error::Internal)?;
-                    gemm_into(pb, nodes, 0.0, &mut y)?;
+                    gemm_into(pb, nodes, 0.0, &mut y, pack)?;
                 }
                 None => {
                     let pe = MatRef::row_major(sp.pe, l, d).ok_or(Error::Internal)?;
-                    gemm_into(p, pe, 0.0, &mut y)?;
+                    gemm_into(p, pe, 0.0, &mut y, pack)?;
                 }
             }
             for row in 0..rows {
@@ -663,7 +674,7 @@ fn self_rows_generic(
                     .t();
                 let mut out = MatMut::new(&mut ep[b0 * d + h * dh..], rows, dh, d, 1)
                     .ok_or(Error::Internal)?;
-                gemm_into(y, ah, 1.0, &mut out)?;
+                gemm_into(y, ah, 1.0, &mut out, pack)?;
             }
             for e in ep[b0 * d..(b0 + rows) * d].chunks_exact_mut(d) {
                 for (v, &bv) in e.iter_mut().zip(sp.bias) {
@@ -828,6 +839,7 @@ pub fn cross_layer(
         b.v,
         w,
     )?;
+    let pack = split_scratch(w).0;
     let scale = 1.0 / libm::sqrtf(dh as f32);
     let out = b.row_embedding.get_mut(..lq * d).ok_or(Error::Internal)?;
     let q = &b.q[..lq * d];
@@ -843,7 +855,7 @@ pub fn cross_layer(
                 .ok_or(Error::Internal)?
                 .t();
             let mut sm = MatMut::row_major(sc, rows, lm).ok_or(Error::Internal)?;
-            if !gemm(scale, qh, kh, 0.0, &mut sm) {
+            if !gemm(scale, qh, kh, 0.0, &mut sm, pack) {
                 return Err(Error::Internal);
             }
             softmax_rows(sc, lm);
@@ -851,7 +863,7 @@ pub fn cross_layer(
             let vh = MatRef::new(&v[h * dh..], lm, dh, d, 1).ok_or(Error::Internal)?;
             let mut om =
                 MatMut::new(&mut out[i0 * d + h * dh..], rows, dh, d, 1).ok_or(Error::Internal)?;
-            if !gemm(1.0, am, vh, 0.0, &mut om) {
+            if !gemm(1.0, am, vh, 0.0, &mut om, pack) {
                 return Err(Error::Internal);
             }
         }

@@ -39,7 +39,7 @@
 use crate::config::{ModelConfig, Reduction};
 use crate::error::{Error, Result};
 use crate::input::Point;
-use crate::linalg::dense::linear;
+use crate::linalg::dense::{linear, split_scratch};
 use crate::linalg::{MatMut, MatRef, gemm};
 use crate::model::layers::Linear;
 use crate::transformer::basis::{BASIS_MAX, Basis, LowRank, nodes_needed};
@@ -854,17 +854,18 @@ impl<'a, 'w> Embedder<'a, 'w> {
         }
         let mut s = s;
         self.rows(geo, i, g, s.as_deref_mut())?;
-        let add = |rows: &[f32], u: &[f32], scores: &mut [f32]| -> Result<()> {
+        let pack = split_scratch(&mut *self.widen).0;
+        let add = |rows: &[f32], u: &[f32], scores: &mut [f32], pack: &mut [f32]| -> Result<()> {
             let a = MatRef::row_major(rows, l, d).ok_or(Error::Internal)?;
             let b = MatRef::row_major(u, h, d).ok_or(Error::Internal)?.t();
             let mut c = MatMut::row_major(scores, l, h).ok_or(Error::Internal)?;
-            gemm(1.0, a, b, 1.0, &mut c)
+            gemm(1.0, a, b, 1.0, &mut c, pack)
                 .then_some(())
                 .ok_or(Error::Internal)
         };
-        add(&g[..l * d], &rs.up[..h * d], &mut rs.scores[..l * h])?;
+        add(&g[..l * d], &rs.up[..h * d], &mut rs.scores[..l * h], pack)?;
         if let (Some(s), Some(us)) = (s, rs.us) {
-            add(&s[..l * d], &us[..h * d], &mut rs.scores[..l * h])?;
+            add(&s[..l * d], &us[..h * d], &mut rs.scores[..l * h], pack)?;
         }
         Ok(())
     }

@@ -14,17 +14,17 @@ const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(),
 #[test]
 fn preset_workspace_bytes_are_pinned() {
     // (preset, levels halving, levels shrinking by 5/2)
-    // KITTI at 5/2: pyramid points 791 808 + the plan 62 046 208, which peaks at level 4's
+    // KITTI at 5/2: pyramid points 791 808 + the plan 62 226 432, which peaks at level 4's
     // second block (the skip features of levels 1–3, level 4's output and unary2 product).
     let pinned: &[(Preset, usize, usize)] = &[
-        (Preset::GeoTransformerKitti, 111_951_936, 62_838_016),
-        (Preset::GeoTransformer3DMatch, 91_238_848, 57_523_200),
+        (Preset::GeoTransformerKitti, 112_132_160, 63_018_240),
+        (Preset::GeoTransformer3DMatch, 91_463_616, 58_133_504),
         // The SEM and 64 skeleton tokens: the head fits beside the kept features only 1.4 MB
         // above the KITTI plan.
-        (Preset::SpealKitti, 111_951_936, 64_230_656),
-        (Preset::GeoTransformerKittiSmall, 30_896_192, 19_837_952),
-        (Preset::GeoTransformer3DMatchSmall, 24_611_968, 16_822_784),
-        (Preset::SpealKittiSmall, 32_037_888, 19_837_952),
+        (Preset::SpealKitti, 112_132_160, 64_410_880),
+        (Preset::GeoTransformerKittiSmall, 31_076_416, 20_018_176),
+        (Preset::GeoTransformer3DMatchSmall, 25_187_456, 17_003_008),
+        (Preset::SpealKittiSmall, 31_536_128, 20_018_176),
     ];
     for &(p, halving, lidar) in pinned {
         let got = (
@@ -37,7 +37,7 @@ fn preset_workspace_bytes_are_pinned() {
         (1..5).map(|s| LIDAR.level(s)).collect::<Vec<_>>(),
         [8_000, 3_200, 1_280, 512]
     );
-    assert_eq!(KITTI_BYTES, 62_838_016);
+    assert_eq!(KITTI_BYTES, 63_018_240);
     for p in [Preset::GeoTransformerKitti, Preset::SpealKitti] {
         assert!(
             workspace_bytes(&p.config(), &LIDAR) <= 64 << 20,
@@ -50,7 +50,7 @@ fn preset_workspace_bytes_are_pinned() {
 /// `speal-micro` on a microcontroller: its f16 blob fits 1 MiB of flash, its arena at
 /// [`workspace::MICRO_CAPACITY`] (2 × 2 048 points, levels halving) fits 12 MiB, and the
 /// stack budget the firmwares check is 128 KiB (they measure 96 488 bytes in Rust, 50 652 in
-/// C). With every level at 2 048 points (no subsampling assumed) the arena would be 13.6 MB.
+/// C). With every level at 2 048 points (no subsampling assumed) the arena would be 14.1 MB.
 #[test]
 fn micro_preset_fits_a_microcontroller() {
     use speal_core::tensor::DType;
@@ -63,7 +63,7 @@ fn micro_preset_fits_a_microcontroller() {
     };
     assert_eq!(
         (blob.len(), arena, workspace_bytes(&c, &flat)),
-        (317_698, 3_326_784, 13_565_760)
+        (317_698, 3_877_696, 14_116_672)
     );
     assert!(blob.len() <= 1 << 20 && arena <= 12 << 20);
     assert_eq!(workspace::STACK_BUDGET, 128 << 10);

@@ -1,0 +1,371 @@
+//! Micro-kernels of the packed GEMM ([`super::gemm`]): each updates one `MR × NR` tile of `C`
+//! from a packed `A` sliver (`kc` steps of `MR` values) and a packed `B` sliver (`kc` steps of
+//! `NR` values): `C[i][j] ← C[i][j] + Σ_p A[p][i]·B[p][j]`, the sum taken in increasing `p`.
+//!
+//! Every kernel keeps the same per-element order (the value of `C`, then one product added per
+//! `p`); the non-fused variants round each product and each sum (`mul`, then `add`), so all of
+//! them give identical bits, whatever the tile width: that is the bit-exact mode. The fused
+//! variants (`FUSED = true`) use fused multiply-adds, one rounding per step.
+//!
+//! | kernel | tile | instructions | chosen |
+//! |---|---|---|---|
+//! | [`Kernel::Avx512`] | 8 × 32 | AVX-512F (`zmm`) | x86-64: at run time with `std`, by `target_feature` without |
+//! | [`Kernel::Avx2`] | 6 × 16 | AVX2 + FMA (`ymm`) | x86-64: at run time with `std`, by `target_feature` without |
+//! | [`Kernel::Neon`] | 8 × 8 | NEON (`q`) | aarch64 |
+//! | [`Kernel::Scalar`] | 4 × 4 | f32 scalar (16 accumulators) | everywhere else (Cortex-M4F/M7, i686, Miri) |
+//!
+//! This module is the only place of the GEMM allowed `unsafe`: the SIMD kernels read and
+//! write through raw pointers, after [`Kernel::run`] has checked every slice length.
+#![allow(unsafe_code)]
+
+/// The widest tile any kernel uses (`MR · NR`), the size of the driver's edge-tile buffer.
+pub const MAX_TILE: usize = 8 * 32;
+
+/// A micro-kernel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernel {
+    /// Portable register-tiled kernel, 4 × 4 (16 accumulators: fits the 32 `s` registers of a
+    /// Cortex-M4F/M7 FPU with its `A` and `B` values). Never fused.
+    Scalar,
+    /// AVX2 + FMA, 6 × 16 (12 `ymm` accumulators).
+    Avx2,
+    /// AVX-512F, 8 × 32 (16 `zmm` accumulators).
+    Avx512,
+    /// NEON, 8 × 8 (16 `q` accumulators).
+    Neon,
+}
+
+impl Kernel {
+    /// Every kernel, in the order of preference of [`Kernel::detect`] (best last).
+    pub const ALL: [Kernel; 4] = [Kernel::Scalar, Kernel::Neon, Kernel::Avx2, Kernel::Avx512];
+
+    /// Tile rows.
+    pub const fn mr(self) -> usize {
+        match self {
+            Kernel::Scalar => 4,
+            Kernel::Avx2 => 6,
+            Kernel::Avx512 | Kernel::Neon => 8,
+        }
+    }
+
+    /// Tile columns.
+    pub const fn nr(self) -> usize {
+        match self {
+            Kernel::Scalar => 4,
+            Kernel::Avx2 => 16,
+            Kernel::Avx512 => 32,
+            Kernel::Neon => 8,
+        }
+    }
+
+    /// Whether this build can run the kernel on this CPU: with `std`, the x86-64 kernels are
+    /// looked up at run time; without, only the kernels the target enables at compile time.
+    /// Under Miri only the scalar kernel (Miri does not run these intrinsics).
+    pub fn available(self) -> bool {
+        match self {
+            Kernel::Scalar => true,
+            Kernel::Avx2 => avx2_available(),
+            Kernel::Avx512 => avx512_available(),
+            Kernel::Neon => cfg!(all(
+                not(miri),
+                target_arch = "aarch64",
+                target_feature = "neon"
+            )),
+        }
+    }
+
+    /// The best kernel available ([`Kernel::available`]).
+    pub fn detect() -> Kernel {
+        let mut best = Kernel::Scalar;
+        for k in Kernel::ALL {
+            if k.available() {
+                best = k;
+            }
+        }
+        best
+    }
+
+    /// Runs the kernel on one tile: `c[i·ldc + j]` for `i < mr`, `j < nr`, with `a` holding
+    /// `kc · mr` and `b` `kc · nr` packed values. `false` (nothing done) when a slice is too
+    /// short, `ldc < nr`, or the kernel is not [`Kernel::available`].
+    pub fn run(
+        self,
+        fused: bool,
+        kc: usize,
+        a: &[f32],
+        b: &[f32],
+        c: &mut [f32],
+        ldc: usize,
+    ) -> bool {
+        let (mr, nr) = (self.mr(), self.nr());
+        let ok = kc.checked_mul(mr).is_some_and(|n| a.len() >= n)
+            && kc.checked_mul(nr).is_some_and(|n| b.len() >= n)
+            && ldc >= nr
+            && (mr - 1)
+                .checked_mul(ldc)
+                .and_then(|n| n.checked_add(nr))
+                .is_some_and(|n| c.len() >= n);
+        if !ok || !self.available() {
+            return false;
+        }
+        match self {
+            Kernel::Scalar => scalar::<4, 4>(kc, a, b, c, ldc),
+            Kernel::Avx2 => avx2_run(fused, kc, a, b, c, ldc),
+            Kernel::Avx512 => avx512_run(fused, kc, a, b, c, ldc),
+            Kernel::Neon => neon_run(fused, kc, a, b, c, ldc),
+        }
+        true
+    }
+}
+
+/// The portable kernel: `MR × NR` accumulators in local variables (registers once unrolled),
+/// one product rounded and added per step.
+fn scalar<const MR: usize, const NR: usize>(
+    kc: usize,
+    a: &[f32],
+    b: &[f32],
+    c: &mut [f32],
+    ldc: usize,
+) {
+    let mut acc = [[0.0f32; NR]; MR];
+    for (i, row) in acc.iter_mut().enumerate() {
+        if let Some(src) = c.get(i * ldc..i * ldc + NR) {
+            row.copy_from_slice(src);
+        }
+    }
+    for (ap, bp) in a.chunks_exact(MR).zip(b.chunks_exact(NR)).take(kc) {
+        let (Ok(ap), Ok(bp)) = (<&[f32; MR]>::try_from(ap), <&[f32; NR]>::try_from(bp)) else {
+            return;
+        };
+        for i in 0..MR {
+            for j in 0..NR {
+                acc[i][j] += ap[i] * bp[j];
+            }
+        }
+    }
+    for (i, row) in acc.iter().enumerate() {
+        if let Some(dst) = c.get_mut(i * ldc..i * ldc + NR) {
+            dst.copy_from_slice(row);
+        }
+    }
+}
+
+#[cfg(all(not(miri), target_arch = "x86_64", feature = "std"))]
+fn avx2_available() -> bool {
+    std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+}
+
+#[cfg(all(not(miri), target_arch = "x86_64", not(feature = "std")))]
+fn avx2_available() -> bool {
+    cfg!(all(target_feature = "avx2", target_feature = "fma"))
+}
+
+#[cfg(any(miri, not(target_arch = "x86_64")))]
+fn avx2_available() -> bool {
+    false
+}
+
+#[cfg(all(not(miri), target_arch = "x86_64", feature = "std"))]
+fn avx512_available() -> bool {
+    std::is_x86_feature_detected!("avx512f")
+}
+
+#[cfg(all(not(miri), target_arch = "x86_64", not(feature = "std")))]
+fn avx512_available() -> bool {
+    cfg!(target_feature = "avx512f")
+}
+
+#[cfg(any(miri, not(target_arch = "x86_64")))]
+fn avx512_available() -> bool {
+    false
+}
+
+#[cfg(all(not(miri), target_arch = "x86_64"))]
+fn avx2_run(fused: bool, kc: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: usize) {
+    // SAFETY: `Kernel::run` checked that `a` holds kc·6 values, `b` kc·16, that `c` holds
+    // 5·ldc + 16 with ldc ≥ 16 (every row of the tile), and that the CPU has AVX2 and FMA.
+    unsafe {
+        if fused {
+            x86::avx2_6x16::<true>(kc, a.as_ptr(), b.as_ptr(), c.as_mut_ptr(), ldc);
+        } else {
+            x86::avx2_6x16::<false>(kc, a.as_ptr(), b.as_ptr(), c.as_mut_ptr(), ldc);
+        }
+    }
+}
+
+#[cfg(all(not(miri), target_arch = "x86_64"))]
+fn avx512_run(fused: bool, kc: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: usize) {
+    // SAFETY: `Kernel::run` checked that `a` holds kc·8 values, `b` kc·32, that `c` holds
+    // 7·ldc + 32 with ldc ≥ 32, and that the CPU has AVX-512F.
+    unsafe {
+        if fused {
+            x86::avx512_8x32::<true>(kc, a.as_ptr(), b.as_ptr(), c.as_mut_ptr(), ldc);
+        } else {
+            x86::avx512_8x32::<false>(kc, a.as_ptr(), b.as_ptr(), c.as_mut_ptr(), ldc);
+        }
+    }
+}
+
+#[cfg(any(miri, not(target_arch = "x86_64")))]
+fn avx2_run(_: bool, _: usize, _: &[f32], _: &[f32], _: &mut [f32], _: usize) {}
+
+#[cfg(any(miri, not(target_arch = "x86_64")))]
+fn avx512_run(_: bool, _: usize, _: &[f32], _: &[f32], _: &mut [f32], _: usize) {}
+
+#[cfg(all(not(miri), target_arch = "aarch64", target_feature = "neon"))]
+fn neon_run(fused: bool, kc: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: usize) {
+    // SAFETY: `Kernel::run` checked that `a` holds kc·8 values, `b` kc·8, and that `c` holds
+    // 7·ldc + 8 with ldc ≥ 8; the target enables NEON.
+    unsafe {
+        if fused {
+            arm::neon_8x8::<true>(kc, a.as_ptr(), b.as_ptr(), c.as_mut_ptr(), ldc);
+        } else {
+            arm::neon_8x8::<false>(kc, a.as_ptr(), b.as_ptr(), c.as_mut_ptr(), ldc);
+        }
+    }
+}
+
+#[cfg(not(all(not(miri), target_arch = "aarch64", target_feature = "neon")))]
+fn neon_run(_: bool, _: usize, _: &[f32], _: &[f32], _: &mut [f32], _: usize) {}
+
+#[cfg(all(not(miri), target_arch = "x86_64"))]
+mod x86 {
+    use core::arch::x86_64::*;
+
+    /// 6 × 16 tile, two `ymm` accumulators per row.
+    ///
+    /// # Safety
+    /// `a` must be valid for `kc·6` reads, `b` for `kc·16`, `c` for reads and writes of
+    /// `c[i·ldc + j]`, `i < 6`, `j < 16`; the CPU must support AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn avx2_6x16<const FUSED: bool>(
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+    ) {
+        // SAFETY: every offset below stays inside the extents the caller guarantees: rows
+        // i < 6 of `c` at i·ldc + {0, 8} (8 lanes each), step p < kc of `b` at 16·p + {0, 8}
+        // and of `a` at 6·p + i.
+        unsafe {
+            let mut acc = [[_mm256_setzero_ps(); 2]; 6];
+            for (i, row) in acc.iter_mut().enumerate() {
+                row[0] = _mm256_loadu_ps(c.add(i * ldc));
+                row[1] = _mm256_loadu_ps(c.add(i * ldc + 8));
+            }
+            for p in 0..kc {
+                let b0 = _mm256_loadu_ps(b.add(16 * p));
+                let b1 = _mm256_loadu_ps(b.add(16 * p + 8));
+                let ap = a.add(6 * p);
+                for (i, row) in acc.iter_mut().enumerate() {
+                    let ai = _mm256_set1_ps(*ap.add(i));
+                    if FUSED {
+                        row[0] = _mm256_fmadd_ps(ai, b0, row[0]);
+                        row[1] = _mm256_fmadd_ps(ai, b1, row[1]);
+                    } else {
+                        row[0] = _mm256_add_ps(row[0], _mm256_mul_ps(ai, b0));
+                        row[1] = _mm256_add_ps(row[1], _mm256_mul_ps(ai, b1));
+                    }
+                }
+            }
+            for (i, row) in acc.iter().enumerate() {
+                _mm256_storeu_ps(c.add(i * ldc), row[0]);
+                _mm256_storeu_ps(c.add(i * ldc + 8), row[1]);
+            }
+        }
+    }
+
+    /// 8 × 32 tile, two `zmm` accumulators per row.
+    ///
+    /// # Safety
+    /// `a` must be valid for `kc·8` reads, `b` for `kc·32`, `c` for reads and writes of
+    /// `c[i·ldc + j]`, `i < 8`, `j < 32`; the CPU must support AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn avx512_8x32<const FUSED: bool>(
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+    ) {
+        // SAFETY: every offset below stays inside the extents the caller guarantees: rows
+        // i < 8 of `c` at i·ldc + {0, 16} (16 lanes each), step p < kc of `b` at
+        // 32·p + {0, 16} and of `a` at 8·p + i.
+        unsafe {
+            let mut acc = [[_mm512_setzero_ps(); 2]; 8];
+            for (i, row) in acc.iter_mut().enumerate() {
+                row[0] = _mm512_loadu_ps(c.add(i * ldc));
+                row[1] = _mm512_loadu_ps(c.add(i * ldc + 16));
+            }
+            for p in 0..kc {
+                let b0 = _mm512_loadu_ps(b.add(32 * p));
+                let b1 = _mm512_loadu_ps(b.add(32 * p + 16));
+                let ap = a.add(8 * p);
+                for (i, row) in acc.iter_mut().enumerate() {
+                    let ai = _mm512_set1_ps(*ap.add(i));
+                    if FUSED {
+                        row[0] = _mm512_fmadd_ps(ai, b0, row[0]);
+                        row[1] = _mm512_fmadd_ps(ai, b1, row[1]);
+                    } else {
+                        row[0] = _mm512_add_ps(row[0], _mm512_mul_ps(ai, b0));
+                        row[1] = _mm512_add_ps(row[1], _mm512_mul_ps(ai, b1));
+                    }
+                }
+            }
+            for (i, row) in acc.iter().enumerate() {
+                _mm512_storeu_ps(c.add(i * ldc), row[0]);
+                _mm512_storeu_ps(c.add(i * ldc + 16), row[1]);
+            }
+        }
+    }
+}
+
+#[cfg(all(not(miri), target_arch = "aarch64", target_feature = "neon"))]
+mod arm {
+    use core::arch::aarch64::*;
+
+    /// 8 × 8 tile, two `q` accumulators per row.
+    ///
+    /// # Safety
+    /// `a` must be valid for `kc·8` reads, `b` for `kc·8`, `c` for reads and writes of
+    /// `c[i·ldc + j]`, `i < 8`, `j < 8`; NEON must be enabled.
+    #[target_feature(enable = "neon")]
+    pub(super) unsafe fn neon_8x8<const FUSED: bool>(
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+    ) {
+        // SAFETY: every offset below stays inside the extents the caller guarantees: rows
+        // i < 8 of `c` at i·ldc + {0, 4} (4 lanes each), step p < kc of `b` at 8·p + {0, 4}
+        // and of `a` at 8·p + i.
+        unsafe {
+            let mut acc = [[vdupq_n_f32(0.0); 2]; 8];
+            for (i, row) in acc.iter_mut().enumerate() {
+                row[0] = vld1q_f32(c.add(i * ldc));
+                row[1] = vld1q_f32(c.add(i * ldc + 4));
+            }
+            for p in 0..kc {
+                let b0 = vld1q_f32(b.add(8 * p));
+                let b1 = vld1q_f32(b.add(8 * p + 4));
+                let ap = a.add(8 * p);
+                for (i, row) in acc.iter_mut().enumerate() {
+                    let ai = vdupq_n_f32(*ap.add(i));
+                    if FUSED {
+                        row[0] = vfmaq_f32(row[0], b0, ai);
+                        row[1] = vfmaq_f32(row[1], b1, ai);
+                    } else {
+                        row[0] = vaddq_f32(row[0], vmulq_f32(b0, ai));
+                        row[1] = vaddq_f32(row[1], vmulq_f32(b1, ai));
+                    }
+                }
+            }
+            for (i, row) in acc.iter().enumerate() {
+                vst1q_f32(c.add(i * ldc), row[0]);
+                vst1q_f32(c.add(i * ldc + 4), row[1]);
+            }
+        }
+    }
+}
