@@ -285,11 +285,11 @@ mod tests {
         let lidar = Capacity::geometric_ratio(20_000, 5, 2);
         let pinned: [(Preset, usize, usize); 10] = [
             (Preset::GeoTransformerKitti, 1_037_882_112, 63_018_240),
-            (Preset::GeoTransformer3DMatch, 555_092_224, 58_133_504),
+            (Preset::GeoTransformer3DMatch, 555_137_280, 58_178_560),
             (Preset::SpealKitti, 1_037_882_112, 64_410_880),
-            (Preset::GeoTransformerKittiSmall, 278_436_928, 20_018_176),
-            (Preset::GeoTransformer3DMatchSmall, 134_323_648, 17_003_008),
-            (Preset::SpealKittiSmall, 275_200_640, 20_018_176),
+            (Preset::GeoTransformerKittiSmall, 278_432_832, 20_018_176),
+            (Preset::GeoTransformer3DMatchSmall, 134_317_504, 17_003_008),
+            (Preset::SpealKittiSmall, 275_188_352, 20_018_176),
             (Preset::SpealLidar, 280_254_720, 17_437_504),
             (Preset::GeoTransformerLidar, 285_071_680, 15_543_104),
             (Preset::SpealTiny, 139_976_000, 15_255_552),
@@ -332,7 +332,7 @@ mod tests {
         #[cfg(target_pointer_width = "64")]
         {
             assert_eq!(checked_workspace_bytes(&kitti, &big), Some(5_179_642_112));
-            assert_eq!(checked_workspace_bytes(&dm, &big), Some(2_749_652_224));
+            assert_eq!(checked_workspace_bytes(&dm, &big), Some(2_749_697_280));
             for p in Preset::ALL {
                 let c = p.config();
                 for cap in [huge, dense] {
@@ -359,7 +359,7 @@ mod tests {
             assert_eq!(workspace_bytes(&kitti, &big), usize::MAX);
             assert_eq!(checked_workspace_bytes(&kitti, &big), None);
             // Below 4 GiB but above `isize::MAX`: exact, and still no slice can hold it.
-            assert_eq!(workspace_bytes(&dm, &big), 2_749_652_224);
+            assert_eq!(workspace_bytes(&dm, &big), 2_749_697_280);
             assert_eq!(checked_workspace_bytes(&dm, &big), None);
             for p in Preset::ALL {
                 let c = p.config();

@@ -23,7 +23,7 @@
 //! `unsafe` is confined to [`super::kernels`]; this module is safe Rust: every view is
 //! bounds-checked when it is built and every tile handed to a kernel is a checked slice.
 
-use super::kernels::{Kernel, MAX_TILE};
+use super::kernels::{Kernel, MAX_MR, MAX_TILE};
 
 /// A read-only strided matrix view: element (i, j) is `data[i·rs + j·cs]`.
 #[derive(Debug, Clone, Copy)]
@@ -120,11 +120,11 @@ impl<'a> MatMut<'a> {
 }
 
 /// Inner-dimension block (`kc`): rows of a packed `B` block, columns of a packed `A` block.
-pub const KC: usize = 128;
+pub const KC: usize = 256;
 /// Row block of `A` (`mc`), a multiple of every kernel's `MR`.
-pub const MC: usize = 96;
+pub const MC: usize = 48;
 /// Column block of `B` (`nc`), a multiple of every kernel's `NR`.
-pub const NC: usize = 256;
+pub const NC: usize = 128;
 /// Floats of the packing scratch [`gemm`] takes at full blocking: `KC · (MC + NC)`.
 pub const PACK_LEN: usize = KC * (MC + NC);
 /// Bytes of the packing scratch.
@@ -252,7 +252,12 @@ pub fn gemm_with(
         return true;
     };
     let (mr, nr) = (kernel.mr(), kernel.nr());
-    if bl.kc == 0 || bl.mc == 0 || bl.nc == 0 || bl.mc % mr != 0 || bl.nc % nr != 0 {
+    if bl.kc == 0
+        || bl.mc == 0
+        || bl.nc == 0
+        || !bl.mc.is_multiple_of(mr)
+        || !bl.nc.is_multiple_of(nr)
+    {
         return false;
     }
     let Some((apack, rest)) = pack.split_at_mut_checked(bl.kc * bl.mc) else {
@@ -313,6 +318,19 @@ fn pack_b(b: &MatRef<'_>, pc: usize, kc: usize, jc: usize, nc: usize, nr: usize,
     {
         let j0 = jc + q * nr;
         let w = nr.min(jc + nc - j0);
+        if b.rs == 1 && b.cs != 1 {
+            // Contiguous columns (a transposed weight): column by column.
+            if w < nr {
+                sliver.fill(0.0);
+            }
+            for jj in 0..w {
+                let s = (j0 + jj) * b.cs + pc;
+                for (dst, &x) in sliver.chunks_exact_mut(nr).zip(&b.data[s..s + kc]) {
+                    dst[jj] = x;
+                }
+            }
+            continue;
+        }
         for (p, dst) in sliver.chunks_exact_mut(nr).enumerate() {
             let row = (pc + p) * b.rs;
             if b.cs == 1 {
@@ -328,7 +346,8 @@ fn pack_b(b: &MatRef<'_>, pc: usize, kc: usize, jc: usize, nc: usize, nr: usize,
 }
 
 /// Packs `alpha · a[ic..ic+mc, pc..pc+kc]` into slivers of `mr` rows (`kc · mr` floats each,
-/// step by step), zero-padding the last sliver.
+/// step by step), zero-padding the last sliver. Contiguous rows (`cs = 1`) are read row by row
+/// and contiguous columns (`rs = 1`, a transposed view) step by step.
 #[allow(clippy::too_many_arguments)]
 fn pack_a(
     alpha: f32,
@@ -347,15 +366,35 @@ fn pack_a(
     {
         let i0 = ic + r * mr;
         let h = mr.min(ic + mc - i0);
-        for ii in 0..h {
-            let base = (i0 + ii) * a.rs + pc * a.cs;
-            for (p, d) in sliver.iter_mut().skip(ii).step_by(mr).enumerate() {
-                *d = alpha * a.data[base + p * a.cs];
+        if a.rs == 1 {
+            for (p, dst) in sliver.chunks_exact_mut(mr).enumerate() {
+                let s = (pc + p) * a.cs + i0;
+                for (d, &x) in dst.iter_mut().zip(&a.data[s..s + h]) {
+                    *d = alpha * x;
+                }
+                dst[h..].fill(0.0);
             }
-        }
-        for ii in h..mr {
-            for d in sliver.iter_mut().skip(ii).step_by(mr) {
-                *d = 0.0;
+        } else if a.cs == 1 {
+            // The sliver's rows are read side by side (step by step), so that their cache
+            // lines are fetched together: row after row, each short run would wait for memory.
+            let mut rows: [&[f32]; MAX_MR] = [&[]; MAX_MR];
+            for (ii, row) in rows.iter_mut().enumerate().take(h) {
+                let s = (i0 + ii) * a.rs + pc;
+                *row = &a.data[s..s + kc];
+            }
+            for (p, dst) in sliver.chunks_exact_mut(mr).enumerate() {
+                for (d, row) in dst.iter_mut().zip(&rows[..h]) {
+                    *d = alpha * row[p];
+                }
+                dst[h..].fill(0.0);
+            }
+        } else {
+            for (p, dst) in sliver.chunks_exact_mut(mr).enumerate() {
+                let col = (pc + p) * a.cs;
+                for (ii, d) in dst[..h].iter_mut().enumerate() {
+                    *d = alpha * a.data[(i0 + ii) * a.rs + col];
+                }
+                dst[h..].fill(0.0);
             }
         }
     }
@@ -448,7 +487,7 @@ mod tests {
         let mut out = [0.0f32; 4096];
         for (i, x) in out.iter_mut().take(len).enumerate() {
             let h = (i.wrapping_mul(2_654_435_761) ^ seed.wrapping_mul(40_503)) % 1009;
-            *x = if h % 13 == 0 {
+            *x = if h.is_multiple_of(13) {
                 0.0
             } else {
                 (h as f32 - 504.0) / 167.0
@@ -546,6 +585,13 @@ mod tests {
             c_cols: false,
         },
     ];
+
+    /// The cases to run: under Miri only the small ones (it interprets every step).
+    fn cases() -> impl Iterator<Item = &'static Case> {
+        CASES
+            .iter()
+            .filter(|c| !cfg!(miri) || c.m * c.k * c.n <= 10_000)
+    }
 
     /// Runs `f(a, b, c)` for the case's views, `c` starting at `c0`; returns `c`'s storage.
     fn with_views(
@@ -669,7 +715,7 @@ mod tests {
                 continue;
             }
             for mode in [Mode::Exact, Mode::Fast] {
-                for case in &CASES {
+                for case in cases() {
                     let c0 = values(4096, 3);
                     let bl = Blocking::fit(pack.len(), case.m, case.k, case.n, kernel);
                     let got = with_views(case, &c0, |a, b, c| {
@@ -684,7 +730,7 @@ mod tests {
     #[test]
     fn exact_mode_bits_do_not_depend_on_kernel_or_blocking() {
         let mut pack = [0.0f32; 8192];
-        for case in &CASES {
+        for case in cases() {
             let c0 = values(4096, 4);
             let reference = with_views(case, &c0, |a, b, c| {
                 assert!(gemm_with(

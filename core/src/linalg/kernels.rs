@@ -20,6 +20,8 @@
 
 /// The widest tile any kernel uses (`MR · NR`), the size of the driver's edge-tile buffer.
 pub const MAX_TILE: usize = 8 * 32;
+/// The most rows of any kernel's tile.
+pub const MAX_MR: usize = 8;
 
 /// A micro-kernel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -119,7 +121,7 @@ impl Kernel {
 }
 
 /// The portable kernel: `MR × NR` accumulators in local variables (registers once unrolled),
-/// one product rounded and added per step.
+/// one product rounded and added per step. The caller ([`Kernel::run`]) checked the lengths.
 fn scalar<const MR: usize, const NR: usize>(
     kc: usize,
     a: &[f32],
@@ -127,16 +129,18 @@ fn scalar<const MR: usize, const NR: usize>(
     c: &mut [f32],
     ldc: usize,
 ) {
+    let (Some(a), Some(b)) = (a.get(..kc * MR), b.get(..kc * NR)) else {
+        return;
+    };
+    let (a, _) = a.as_chunks::<MR>();
+    let (b, _) = b.as_chunks::<NR>();
     let mut acc = [[0.0f32; NR]; MR];
     for (i, row) in acc.iter_mut().enumerate() {
         if let Some(src) = c.get(i * ldc..i * ldc + NR) {
             row.copy_from_slice(src);
         }
     }
-    for (ap, bp) in a.chunks_exact(MR).zip(b.chunks_exact(NR)).take(kc) {
-        let (Ok(ap), Ok(bp)) = (<&[f32; MR]>::try_from(ap), <&[f32; NR]>::try_from(bp)) else {
-            return;
-        };
+    for (ap, bp) in a.iter().zip(b) {
         for i in 0..MR {
             for j in 0..NR {
                 acc[i][j] += ap[i] * bp[j];

@@ -18,13 +18,13 @@ fn preset_workspace_bytes_are_pinned() {
     // second block (the skip features of levels 1–3, level 4's output and unary2 product).
     let pinned: &[(Preset, usize, usize)] = &[
         (Preset::GeoTransformerKitti, 112_132_160, 63_018_240),
-        (Preset::GeoTransformer3DMatch, 91_463_616, 58_133_504),
+        (Preset::GeoTransformer3DMatch, 91_508_672, 58_178_560),
         // The SEM and 64 skeleton tokens: the head fits beside the kept features only 1.4 MB
         // above the KITTI plan.
         (Preset::SpealKitti, 112_132_160, 64_410_880),
         (Preset::GeoTransformerKittiSmall, 31_076_416, 20_018_176),
-        (Preset::GeoTransformer3DMatchSmall, 25_187_456, 17_003_008),
-        (Preset::SpealKittiSmall, 31_536_128, 20_018_176),
+        (Preset::GeoTransformer3DMatchSmall, 25_181_312, 17_003_008),
+        (Preset::SpealKittiSmall, 31_523_840, 20_018_176),
     ];
     for &(p, halving, lidar) in pinned {
         let got = (
