@@ -2,7 +2,7 @@
 //! (`data/micro.speal`, trained on this one pair: see the firmware README) registers the
 //! 3DMatch redkitchen pair voxelised at 8 cm (`data/ref.f32`, `data/src.f32`) at
 //! [`MICRO_CAPACITY`] within 2° and 0.3 m of the ground truth (`data/gt.txt`), and the no_std
-//! build of the engine on this host (portable kernels, no FMA) must give the transform and the
+//! build of the engine on this host (the GEMM's bit-exact mode, no FMA) must give the transform and the
 //! inlier count of `data/expected.bin` bit for bit: the firmwares compare against the same
 //! file on the emulated boards.
 //!
