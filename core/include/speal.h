@@ -285,6 +285,32 @@ int32_t speal_register_staged(const struct SpealModel *model,
                               SpealStageHook hook,
                               void *context);
 
+// `speal_register` with a heading search (`speal_core::heading`): the source is turned about
+// z by `k · 360° / headings` for `k < headings`, each turned copy registered, and the turn
+// with the most inliers kept (`headings` 0 or 1: the source as given, `speal_register`
+// itself). `turned` is scratch for `3 × n_src` floats (may be null when `headings ≤ 1`);
+// `cap` must fit every turned copy (e.g. a capacity from `speal_capacity_for_points`). On
+// success `*result` holds the transform of the source as given; the dense correspondences'
+// source points and the source's skeleton in `outputs` are those of the turned source, and
+// `*turn` (if non-null) the kept turn in radians (turn them back by `R_z(−turn)`).
+//
+// # Safety
+// As `speal_register`; `turned`, if non-null, writable for `3 × n_src` floats and aliasing
+// no other argument; `turn`, if non-null, writable.
+int32_t speal_register_headings(const struct SpealModel *model,
+                                const struct SpealCapacity *cap,
+                                void *workspace,
+                                size_t workspace_len,
+                                float *turned,
+                                const float *src,
+                                size_t n_src,
+                                const float *ref_points,
+                                size_t n_ref,
+                                uint32_t headings,
+                                const struct SpealOutputs *outputs,
+                                struct SpealResult *result,
+                                float *turn);
+
 #ifdef __cplusplus
 }  // extern "C"
 #endif  // __cplusplus
