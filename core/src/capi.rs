@@ -206,6 +206,17 @@ impl From<SpealCapacity> for Capacity {
     }
 }
 
+impl From<Capacity> for SpealCapacity {
+    fn from(c: Capacity) -> SpealCapacity {
+        SpealCapacity {
+            points: c.points,
+            level_points: c.level_points,
+            skeleton: c.skeleton,
+            correspondences: c.correspondences,
+        }
+    }
+}
+
 /// Summary of an opened model.
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]

@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+pub mod firmware;
 pub mod golden;
 pub mod kabsch;
 

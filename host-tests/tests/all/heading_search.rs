@@ -6,23 +6,10 @@
 use speal_core::heading::turn_about_z;
 use speal_core::workspace::{MICRO_CAPACITY, workspace_bytes};
 use speal_core::{Model, Options, register, register_headings};
-use speal_exporter::blob::AlignedBytes;
 use speal_exporter::geometry::{self, Matrix4};
-use speal_host_tests::workspace_root;
+use speal_host_tests::firmware::{self, CModel, points};
 
 type Point = [f32; 3];
-
-fn firmware(name: &str) -> std::path::PathBuf {
-    workspace_root().join("host-tests/firmware/data").join(name)
-}
-
-fn points(name: &str) -> Vec<Point> {
-    let bytes = std::fs::read(firmware(name)).unwrap();
-    bytemuck::pod_collect_to_vec::<u8, f32>(&bytes)
-        .chunks_exact(3)
-        .map(|c| [c[0], c[1], c[2]])
-        .collect()
-}
 
 /// 3DMatch's registration thresholds (facts §6.6): 15°, 0.3 m.
 fn registered(t: &[[f32; 4]; 4], gt: &Matrix4) -> (f64, f64, bool) {
@@ -33,9 +20,9 @@ fn registered(t: &[[f32; 4]; 4], gt: &Matrix4) -> (f64, f64, bool) {
 
 #[test]
 fn a_half_turned_source_is_registered_by_the_turn_back() {
-    let blob = AlignedBytes::read(&firmware("micro.speal")).unwrap();
+    let blob = firmware::blob();
     let model = Model::open(blob.as_slice()).unwrap();
-    let gt = geometry::read_transform(&firmware("gt.txt")).unwrap();
+    let gt = geometry::read_transform(&firmware::path("gt.txt")).unwrap();
     let (src, reference) = (points("src.f32"), points("ref.f32"));
     let cap = MICRO_CAPACITY;
     let mut arena = vec![0u64; workspace_bytes(model.config(), &cap).div_ceil(8)];
@@ -96,36 +83,17 @@ fn a_half_turned_source_is_registered_by_the_turn_back() {
 #[test]
 #[allow(unsafe_code)]
 fn the_c_abi_searches_the_same_headings() {
-    use speal_core::capi::{
-        SpealCapacity, SpealModel, SpealResult, speal_model_open, speal_model_storage_size,
-        speal_register_headings,
-    };
-    let blob = AlignedBytes::read(&firmware("micro.speal")).unwrap();
+    use speal_core::capi::{SpealCapacity, SpealResult, speal_register_headings};
+    let blob = firmware::blob();
     let bytes = blob.as_slice();
-    let mut storage = vec![0u64; speal_model_storage_size().div_ceil(8)];
-    let mut model: *const SpealModel = std::ptr::null();
-    // SAFETY: the blob and the storage are live for the whole test and do not alias.
-    let rc = unsafe {
-        speal_model_open(
-            bytes.as_ptr(),
-            bytes.len(),
-            storage.as_mut_ptr().cast(),
-            storage.len() * 8,
-            &mut model,
-        )
-    };
-    assert_eq!(rc, 0);
+    let handle = CModel::open(bytes);
+    let model = handle.model;
     let opened = Model::open(bytes).unwrap();
     let (src, reference) = (points("src.f32"), points("ref.f32"));
     let mut turned_src = vec![[0.0; 3]; src.len()];
     turn_about_z(&src, std::f32::consts::PI, &mut turned_src).unwrap();
     let c = MICRO_CAPACITY;
-    let cap = SpealCapacity {
-        points: c.points,
-        level_points: c.level_points,
-        skeleton: c.skeleton,
-        correspondences: c.correspondences,
-    };
+    let cap = SpealCapacity::from(c);
     let mut arena = vec![0u64; workspace_bytes(opened.config(), &c).div_ceil(8)];
     let (want, heading) = {
         let mut scratch = vec![[0.0; 3]; src.len()];

@@ -4,31 +4,15 @@
 //! with the firmware's capacity (`MICRO_CAPACITY`). The CLI runs the same table
 //! (`speal-cli`'s `cli_register::hostile_clouds_through_the_cli`).
 
-use speal_core::capi::{
-    SpealCapacity, SpealModel, SpealResult, speal_model_open, speal_model_storage_align,
-    speal_model_storage_size, speal_register,
-};
+use speal_core::capi::{SpealCapacity, SpealResult, speal_model_storage_align, speal_register};
 use speal_core::workspace::{MICRO_CAPACITY, workspace_bytes};
 use speal_core::{Model, Options, register};
-use speal_exporter::blob::AlignedBytes;
-use speal_host_tests::workspace_root;
+use speal_host_tests::firmware::{self, CModel, points};
 use speal_testkit::hostile::{Case, Expect, Point, Side, cases, check_transform};
-
-fn firmware(name: &str) -> std::path::PathBuf {
-    workspace_root().join("host-tests/firmware/data").join(name)
-}
-
-fn points(name: &str) -> Vec<Point> {
-    let bytes = std::fs::read(firmware(name)).unwrap();
-    bytemuck::pod_collect_to_vec::<u8, f32>(&bytes)
-        .chunks_exact(3)
-        .map(|c| [c[0], c[1], c[2]])
-        .collect()
-}
 
 /// The table for the firmware pair.
 pub fn table() -> Vec<Case> {
-    let blob = AlignedBytes::read(&firmware("micro.speal")).unwrap();
+    let blob = firmware::blob();
     let model = Model::open(blob.as_slice()).unwrap();
     let voxel = model.config().backbone.init_voxel_size;
     cases(
@@ -66,7 +50,7 @@ fn verdict(
 
 #[test]
 fn hostile_clouds_through_register() {
-    let blob = AlignedBytes::read(&firmware("micro.speal")).unwrap();
+    let blob = firmware::blob();
     let model = Model::open(blob.as_slice()).unwrap();
     let cap = MICRO_CAPACITY;
     let mut arena = vec![0u64; workspace_bytes(model.config(), &cap).div_ceil(8)];
@@ -98,31 +82,13 @@ fn hostile_clouds_through_register() {
 #[test]
 #[allow(unsafe_code)]
 fn hostile_clouds_through_the_c_abi() {
-    let blob = AlignedBytes::read(&firmware("micro.speal")).unwrap();
-    let words = speal_model_storage_size().div_ceil(8);
+    let blob = firmware::blob();
     assert!(speal_model_storage_align() <= 8);
-    let mut storage = vec![0u64; words];
-    let mut model: *const SpealModel = std::ptr::null();
     let bytes = blob.as_slice();
-    // SAFETY: the blob and the storage are live for the whole test and do not alias.
-    let rc = unsafe {
-        speal_model_open(
-            bytes.as_ptr(),
-            bytes.len(),
-            storage.as_mut_ptr().cast(),
-            storage.len() * 8,
-            &mut model,
-        )
-    };
-    assert_eq!(rc, 0);
+    let handle = CModel::open(bytes);
+    let model = handle.model;
     let opened = Model::open(bytes).unwrap();
-    let c = MICRO_CAPACITY;
-    let cap = SpealCapacity {
-        points: c.points,
-        level_points: c.level_points,
-        skeleton: c.skeleton,
-        correspondences: c.correspondences,
-    };
+    let cap = SpealCapacity::from(MICRO_CAPACITY);
     let mut arena = vec![0u64; workspace_bytes(opened.config(), &MICRO_CAPACITY).div_ceil(8)];
     let mut failures = Vec::new();
     for case in table() {
