@@ -8,6 +8,9 @@
 #
 # Each figure comes from one command, printed before it runs; a model that refuses a setting
 # (clouds at a scale it was not trained for) gets its error in the table instead of numbers.
+# The models run with `--headings $HEADINGS` (default 1), and on `forest`, whose blocks lie in
+# frames of any heading, with `--headings $FOREST_HEADINGS` (default 4: the LiDAR models learn
+# relative headings within ±45°).
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 OUT=${OUT:-$ROOT/target/table}
@@ -56,8 +59,10 @@ PY
 datasets+=(3dmatch)
 
 for d in "${datasets[@]}"; do
+    headings=${HEADINGS:-1}
+    [ "$d" = forest ] && headings=${FOREST_HEADINGS:-4}
     for i in 0 1; do
-        say "$SPEAL" eval --model "${models[$i]}" --dataset "$OUT/data/$d" \
+        say "$SPEAL" eval --model "${models[$i]}" --dataset "$OUT/data/$d" --headings "$headings" \
             --json "$OUT/${names[$i]}-$d.json" || true
     done
     say "$SPEAL" baseline --dataset "$OUT/data/$d" --json "$OUT/baseline-$d.json" || true
