@@ -19,11 +19,17 @@
 //! * [`Mode::Fast`] uses fused multiply-adds where the kernel has them: the std build, with the
 //!   best kernel of the CPU looked up at run time (`is_x86_feature_detected!`: AVX-512F, else
 //!   AVX2 + FMA, else scalar on x86-64; NEON on aarch64; scalar elsewhere and under Miri).
+//!   With a kernel that has a fast variant ([`Kernel::has_fast`]: AVX2 + FMA) the order
+//!   differs: no pass over `c` before the product; each tile of the first block of the inner
+//!   dimension sums its products from zero and writes `β·c + α·acc` (`α·acc` when `β = 0`,
+//!   `c` not read), the later blocks add `α·acc`; a row-major `A` is read in place (only a last
+//!   sliver of fewer than `MR` rows is packed, zero-padded), and `B` is packed once per
+//!   (`nc`, `kc`) block for every row block.
 //!
 //! `unsafe` is confined to [`super::kernels`]; this module is safe Rust: every view is
 //! bounds-checked when it is built and every tile handed to a kernel is a checked slice.
 
-use super::kernels::{Kernel, MAX_MR, MAX_TILE};
+use super::kernels::{Kernel, MAX_MR, MAX_TILE, Sliver, Store};
 
 /// A read-only strided matrix view: element (i, j) is `data[i·rs + j·cs]`.
 #[derive(Debug, Clone, Copy)]
@@ -266,6 +272,9 @@ pub fn gemm_with(
     let Some(bpack) = rest.get_mut(..bl.kc * bl.nc) else {
         return false;
     };
+    if mode == Mode::Fast && kernel.has_fast() {
+        return gemm_fast(kernel, bl, alpha, &a, &b, beta, c, apack, bpack);
+    }
     scale(beta, c);
     let (m, k, n) = (a.rows, a.cols, b.cols);
     if m == 0 || n == 0 || k == 0 {
@@ -285,6 +294,118 @@ pub fn gemm_with(
                 pack_a(alpha, &a, ic, mc, pc, kc, mr, apack);
                 if !macro_tile(kernel, fused, kc, (ic, mc), (jc, nc), apack, bpack, c) {
                     return false;
+                }
+                ic += mc;
+            }
+            pc += kc;
+        }
+        jc += nc;
+    }
+    true
+}
+
+/// The fast-mode driver ([`Kernel::run_fast`]): no pass over `c` before the product; the
+/// tiles of the first block of the inner dimension start from zero and write `β·c + α·acc`
+/// (`α·acc` when `β = 0`, `c` not read), the later blocks add `α·acc`. A row-major `A`
+/// (`cs = 1`) is read in place, only a last sliver of fewer than `MR` rows being packed
+/// (zero-padded); another `A` is packed block by block. `B` is packed once per (`nc`, `kc`)
+/// block and shared by every row block.
+#[allow(clippy::too_many_arguments)]
+fn gemm_fast(
+    kernel: Kernel,
+    bl: Blocking,
+    alpha: f32,
+    a: &MatRef<'_>,
+    b: &MatRef<'_>,
+    beta: f32,
+    c: &mut MatMut<'_>,
+    apack: &mut [f32],
+    bpack: &mut [f32],
+) -> bool {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    if m == 0 || n == 0 {
+        return true;
+    }
+    if k == 0 {
+        scale(beta, c);
+        return true;
+    }
+    let (mr, nr) = (kernel.mr(), kernel.nr());
+    let direct = a.cs == 1;
+    let first = if beta == 0.0 {
+        Store::Set
+    } else if beta == 1.0 {
+        Store::Add
+    } else {
+        Store::Blend(beta)
+    };
+    let mut tile = [0.0f32; MAX_TILE];
+    let mut jc = 0;
+    while jc < n {
+        let nc = bl.nc.min(n - jc);
+        let mut pc = 0;
+        while pc < k {
+            let kc = bl.kc.min(k - pc);
+            pack_b(b, pc, kc, jc, nc, nr, bpack);
+            let store = if pc == 0 { first } else { Store::Add };
+            let mut ic = 0;
+            while ic < m {
+                let mc = bl.mc.min(m - ic);
+                let full = if direct { mc / mr } else { 0 };
+                if full * mr < mc {
+                    let i0 = ic + full * mr;
+                    pack_a(1.0, a, i0, ic + mc - i0, pc, kc, mr, apack);
+                }
+                for (q, bs) in bpack
+                    .chunks_exact(kc * nr)
+                    .take(nc.div_ceil(nr))
+                    .enumerate()
+                {
+                    let j0 = jc + q * nr;
+                    let w = nr.min(jc + nc - j0);
+                    for r in 0..mc.div_ceil(mr) {
+                        let i0 = ic + r * mr;
+                        let h = mr.min(ic + mc - i0);
+                        let sliver = if r < full {
+                            Sliver {
+                                data: &a.data[i0 * a.rs + pc..],
+                                rs: a.rs,
+                                cs: 1,
+                            }
+                        } else {
+                            let s = (r - full) * kc * mr;
+                            Sliver {
+                                data: &apack[s..s + kc * mr],
+                                rs: 1,
+                                cs: mr,
+                            }
+                        };
+                        let ok = if h == mr && w == nr && c.cs == 1 {
+                            let off = i0 * c.rs + j0;
+                            let ld = c.rs;
+                            kernel.run_fast(kc, sliver, bs, &mut c.data[off..], ld, alpha, store)
+                        } else {
+                            if store != Store::Set {
+                                for ii in 0..h {
+                                    for jj in 0..w {
+                                        tile[ii * nr + jj] =
+                                            c.data[(i0 + ii) * c.rs + (j0 + jj) * c.cs];
+                                    }
+                                }
+                            }
+                            let ok = kernel.run_fast(kc, sliver, bs, &mut tile, nr, alpha, store);
+                            for ii in 0..h {
+                                for jj in 0..w {
+                                    c.data[(i0 + ii) * c.rs + (j0 + jj) * c.cs] =
+                                        tile[ii * nr + jj];
+                                }
+                            }
+                            ok
+                        };
+                        if !ok {
+                            return false;
+                        }
+                    }
                 }
                 ic += mc;
             }
@@ -781,6 +902,95 @@ mod tests {
                     });
                     for (x, y) in got.iter().zip(&reference) {
                         assert_eq!(x.to_bits(), y.to_bits(), "{kernel:?} {bl:?}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn fast_mode_matches_the_naive_product_at_every_blocking() {
+        let mut pack = [0.0f32; 8192];
+        for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+            let (mr, nr) = (kernel.mr(), kernel.nr());
+            for case in cases() {
+                let blockings = [
+                    Blocking {
+                        kc: 1,
+                        mc: mr,
+                        nc: nr,
+                    },
+                    Blocking {
+                        kc: 7,
+                        mc: 2 * mr,
+                        nc: 3 * nr,
+                    },
+                    Blocking {
+                        kc: 64,
+                        mc: mr,
+                        nc: 4 * nr,
+                    },
+                ];
+                for bl in blockings {
+                    let c0 = values(4096, 5);
+                    let got = with_views(case, &c0, |a, b, c| {
+                        assert!(gemm_with(
+                            kernel,
+                            Mode::Fast,
+                            Some(bl),
+                            1.5,
+                            a,
+                            b,
+                            0.5,
+                            c,
+                            &mut pack
+                        ));
+                    });
+                    check_naive(case, &c0, &got, &std::format!("{kernel:?} {bl:?}"));
+                    // β = 0 overwrites (NaNs in `c` are not read), β = 1 accumulates.
+                    let nan = [f32::NAN; 4096];
+                    let zero = with_views(case, &nan, |a, b, c| {
+                        assert!(gemm_with(
+                            kernel,
+                            Mode::Fast,
+                            Some(bl),
+                            1.5,
+                            a,
+                            b,
+                            0.0,
+                            c,
+                            &mut pack
+                        ));
+                    });
+                    let twice = with_views(case, &got, |a, b, c| {
+                        assert!(gemm_with(
+                            kernel,
+                            Mode::Fast,
+                            Some(bl),
+                            1.5,
+                            a,
+                            b,
+                            1.0,
+                            c,
+                            &mut pack
+                        ));
+                    });
+                    for i in 0..case.m {
+                        for j in 0..case.n {
+                            let idx = c_index(case, i, j);
+                            let prod = got[idx] - 0.5 * c0[idx];
+                            assert!(
+                                (zero[idx] - prod).abs() <= 1e-3 * (1.0 + prod.abs()),
+                                "{kernel:?} {bl:?} β = 0 at ({i}, {j}): {}",
+                                zero[idx]
+                            );
+                            let want = got[idx] + prod;
+                            assert!(
+                                (twice[idx] - want).abs() <= 1e-3 * (1.0 + want.abs()),
+                                "{kernel:?} {bl:?} β = 1 at ({i}, {j}): {}",
+                                twice[idx]
+                            );
+                        }
                     }
                 }
             }

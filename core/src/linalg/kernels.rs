@@ -5,7 +5,10 @@
 //! Every kernel keeps the same per-element order (the value of `C`, then one product added per
 //! `p`); the non-fused variants round each product and each sum (`mul`, then `add`), so all of
 //! them give identical bits, whatever the tile width: that is the bit-exact mode. The fused
-//! variants (`FUSED = true`) use fused multiply-adds, one rounding per step.
+//! variants (`FUSED = true`) use fused multiply-adds, one rounding per step. The AVX2 kernel
+//! also has a fast-mode variant ([`Kernel::run_fast`]): accumulators started at zero, `A` read
+//! through strides (a packed sliver or rows of `A` in place), and the tile written back as
+//! `β·c + α·acc`, `α·acc` or `c + α·acc` ([`Store`]).
 //!
 //! | kernel | tile | instructions | chosen |
 //! |---|---|---|---|
@@ -120,6 +123,73 @@ impl Kernel {
     }
 }
 
+/// How a fast-mode tile ([`Kernel::run_fast`]) is written back: the accumulators start at
+/// zero and the kernel stores `α·acc` combined with `c` as below.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Store {
+    /// `c ← c + α·acc` (a later block of the inner dimension).
+    Add,
+    /// `c ← α·acc`, `c` never read (the first block with `β = 0`).
+    Set,
+    /// `c ← β·c + α·acc` (the first block with `β ≠ 0`).
+    Blend(f32),
+}
+
+/// A sliver of `A` for [`Kernel::run_fast`]: element (i, p) (row `i < MR`, step `p < kc`) is
+/// `data[i·rs + p·cs]`: a packed sliver (`rs = 1`, `cs = MR`) or `MR` rows of a row-major `A`
+/// read in place (`rs` its row stride, `cs = 1`).
+#[derive(Debug, Clone, Copy)]
+pub struct Sliver<'a> {
+    /// The values.
+    pub data: &'a [f32],
+    /// Stride between rows.
+    pub rs: usize,
+    /// Stride between steps.
+    pub cs: usize,
+}
+
+impl Kernel {
+    /// Whether the kernel has a fast-mode variant with zero-started accumulators and strided
+    /// `A` ([`Kernel::run_fast`]) on this CPU.
+    pub fn has_fast(self) -> bool {
+        self == Kernel::Avx2 && self.available()
+    }
+
+    /// The fast-mode (fused) tile: `acc = Σ_p a(i, p)·b[p][j]` from zero, then `c` updated by
+    /// `store` with `alpha·acc` ([`Store`]), `c[i·ldc + j]` for `i < mr`, `j < nr`. `false`
+    /// (nothing done) when `kc = 0`, a slice is too short, `ldc < nr`, or the kernel has no
+    /// such variant ([`Kernel::has_fast`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_fast(
+        self,
+        kc: usize,
+        a: Sliver<'_>,
+        b: &[f32],
+        c: &mut [f32],
+        ldc: usize,
+        alpha: f32,
+        store: Store,
+    ) -> bool {
+        let (mr, nr) = (self.mr(), self.nr());
+        let a_end = (mr - 1)
+            .checked_mul(a.rs)
+            .and_then(|x| kc.checked_sub(1)?.checked_mul(a.cs)?.checked_add(x));
+        let ok = kc > 0
+            && a_end.is_some_and(|e| e < a.data.len())
+            && kc.checked_mul(nr).is_some_and(|n| b.len() >= n)
+            && ldc >= nr
+            && (mr - 1)
+                .checked_mul(ldc)
+                .and_then(|n| n.checked_add(nr))
+                .is_some_and(|n| c.len() >= n);
+        if !ok || !self.has_fast() {
+            return false;
+        }
+        avx2_fast_run(kc, a, b, c, ldc, alpha, store);
+        true
+    }
+}
+
 /// The portable kernel: `MR × NR` accumulators in local variables (registers once unrolled),
 /// one product rounded and added per step. The caller ([`Kernel::run`]) checked the lengths.
 fn scalar<const MR: usize, const NR: usize>(
@@ -196,6 +266,44 @@ fn avx2_run(fused: bool, kc: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: us
         }
     }
 }
+
+#[cfg(all(not(miri), target_arch = "x86_64"))]
+fn avx2_fast_run(
+    kc: usize,
+    a: Sliver<'_>,
+    b: &[f32],
+    c: &mut [f32],
+    ldc: usize,
+    alpha: f32,
+    store: Store,
+) {
+    let (mode, beta) = match store {
+        Store::Add => (0, 1.0),
+        Store::Set => (1, 0.0),
+        Store::Blend(beta) => (2, beta),
+    };
+    // SAFETY: `Kernel::run_fast` checked that kc ≥ 1, that `a` holds element
+    // 5·rs + (kc − 1)·cs (the last of the sliver, every offset i·rs + p·cs being at most it),
+    // that `b` holds kc·16 values, that `c` holds 5·ldc + 16 with ldc ≥ 16, and that the CPU
+    // has AVX2 and FMA.
+    unsafe {
+        x86::avx2_6x16_fast(
+            kc,
+            a.data.as_ptr(),
+            a.rs,
+            a.cs,
+            b.as_ptr(),
+            c.as_mut_ptr(),
+            ldc,
+            alpha,
+            mode,
+            beta,
+        );
+    }
+}
+
+#[cfg(any(miri, not(target_arch = "x86_64")))]
+fn avx2_fast_run(_: usize, _: Sliver<'_>, _: &[f32], _: &mut [f32], _: usize, _: f32, _: Store) {}
 
 #[cfg(all(not(miri), target_arch = "x86_64"))]
 fn avx512_run(fused: bool, kc: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: usize) {
@@ -276,6 +384,70 @@ mod x86 {
             for (i, row) in acc.iter().enumerate() {
                 _mm256_storeu_ps(c.add(i * ldc), row[0]);
                 _mm256_storeu_ps(c.add(i * ldc + 8), row[1]);
+            }
+        }
+    }
+
+    /// 6 × 16 fast-mode tile: twelve `ymm` accumulators started at zero, per step two `B`
+    /// loads and six broadcasts of `A` (element (i, p) at `a[i·rsa + p·csa]`), then
+    /// `c ← α·acc` (`mode` 1, `c` not read), `c ← β·c + α·acc` (`mode` 2) or `c ← c + α·acc`.
+    ///
+    /// # Safety
+    /// `a` must be valid for reads at `i·rsa + p·csa`, `i < 6`, `p < kc`; `b` for `kc·16`
+    /// reads, `c` for reads and writes of `c[i·ldc + j]`, `i < 6`, `j < 16`; the CPU must
+    /// support AVX2 and FMA.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn avx2_6x16_fast(
+        kc: usize,
+        a: *const f32,
+        rsa: usize,
+        csa: usize,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        alpha: f32,
+        mode: u8,
+        beta: f32,
+    ) {
+        // SAFETY: every offset below stays inside the extents the caller guarantees: rows
+        // i < 6 of `a` at i·rsa + p·csa for p < kc, step p of `b` at 16·p + {0, 8}, rows
+        // i < 6 of `c` at i·ldc + {0, 8} (8 lanes each).
+        unsafe {
+            let rows = [
+                a,
+                a.add(rsa),
+                a.add(2 * rsa),
+                a.add(3 * rsa),
+                a.add(4 * rsa),
+                a.add(5 * rsa),
+            ];
+            let mut acc = [[_mm256_setzero_ps(); 2]; 6];
+            let mut bp = b;
+            let mut off = 0;
+            for _ in 0..kc {
+                let b0 = _mm256_loadu_ps(bp);
+                let b1 = _mm256_loadu_ps(bp.add(8));
+                for (row, ap) in acc.iter_mut().zip(rows) {
+                    let ai = _mm256_broadcast_ss(&*ap.add(off));
+                    row[0] = _mm256_fmadd_ps(ai, b0, row[0]);
+                    row[1] = _mm256_fmadd_ps(ai, b1, row[1]);
+                }
+                bp = bp.add(16);
+                off += csa;
+            }
+            let va = _mm256_set1_ps(alpha);
+            let vb = _mm256_set1_ps(beta);
+            for (i, row) in acc.iter().enumerate() {
+                for (h, &x) in row.iter().enumerate() {
+                    let dst = c.add(i * ldc + 8 * h);
+                    let y = match mode {
+                        1 => _mm256_mul_ps(va, x),
+                        2 => _mm256_fmadd_ps(vb, _mm256_loadu_ps(dst), _mm256_mul_ps(va, x)),
+                        _ => _mm256_fmadd_ps(va, x, _mm256_loadu_ps(dst)),
+                    };
+                    _mm256_storeu_ps(dst, y);
+                }
             }
         }
     }
