@@ -131,6 +131,8 @@ pub const KC: usize = 256;
 pub const MC: usize = 48;
 /// Column block of `B` (`nc`), a multiple of every kernel's `NR`.
 pub const NC: usize = 128;
+/// Row blocks of a fast-mode product whose `A` is read in place, in multiples of `mc`.
+const DIRECT_MC: usize = 4;
 /// Floats of the packing scratch [`gemm`] takes at full blocking: `KC · (MC + NC)`.
 pub const PACK_LEN: usize = KC * (MC + NC);
 /// Bytes of the packing scratch.
@@ -332,6 +334,9 @@ fn gemm_fast(
     }
     let (mr, nr) = (kernel.mr(), kernel.nr());
     let direct = a.cs == 1;
+    // Read in place, `A` takes no packing scratch: taller row blocks (A block ~L2) reuse each
+    // packed `B` sliver over more tiles.
+    let mcb = if direct { bl.mc * DIRECT_MC } else { bl.mc };
     let first = if beta == 0.0 {
         Store::Set
     } else if beta == 1.0 {
@@ -350,7 +355,7 @@ fn gemm_fast(
             let store = if pc == 0 { first } else { Store::Add };
             let mut ic = 0;
             while ic < m {
-                let mc = bl.mc.min(m - ic);
+                let mc = mcb.min(m - ic);
                 let full = if direct { mc / mr } else { 0 };
                 if full * mr < mc {
                     let i0 = ic + full * mr;
