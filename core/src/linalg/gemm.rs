@@ -637,7 +637,7 @@ mod tests {
         c_cols: bool,
     }
 
-    const CASES: [Case; 8] = [
+    const CASES: [Case; 10] = [
         Case {
             m: 1,
             k: 1,
@@ -710,13 +710,33 @@ mod tests {
             pad: 0,
             c_cols: false,
         },
+        // Small, with edge tiles on both sides of every kernel: the cases Miri runs.
+        Case {
+            m: 9,
+            k: 5,
+            n: 7,
+            at: true,
+            bt: false,
+            pad: 1,
+            c_cols: false,
+        },
+        Case {
+            m: 6,
+            k: 11,
+            n: 5,
+            at: false,
+            bt: true,
+            pad: 0,
+            c_cols: true,
+        },
     ];
 
-    /// The cases to run: under Miri only the small ones (it interprets every step).
+    /// The cases to run: under Miri only the small ones (it interprets every step; the
+    /// larger cases took it minutes).
     fn cases() -> impl Iterator<Item = &'static Case> {
         CASES
             .iter()
-            .filter(|c| !cfg!(miri) || c.m * c.k * c.n <= 10_000)
+            .filter(|c| !cfg!(miri) || c.m * c.k * c.n <= 1_000)
     }
 
     /// Runs `f(a, b, c)` for the case's views, `c` starting at `c0`; returns `c`'s storage.
