@@ -892,26 +892,8 @@ mod tests {
                 ));
             });
             for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
-                let (mr, nr) = (kernel.mr(), kernel.nr());
-                let blockings = [
-                    Blocking::fit(pack.len(), case.m, case.k, case.n, kernel).unwrap(),
-                    Blocking {
-                        kc: 1,
-                        mc: mr,
-                        nc: nr,
-                    },
-                    Blocking {
-                        kc: 7,
-                        mc: 2 * mr,
-                        nc: 3 * nr,
-                    },
-                    Blocking {
-                        kc: 64,
-                        mc: mr,
-                        nc: 4 * nr,
-                    },
-                ];
-                for bl in blockings {
+                let fitted = Blocking::fit(pack.len(), case.m, case.k, case.n, kernel).unwrap();
+                for bl in core::iter::once(fitted).chain(small_blockings(kernel)) {
                     let got = with_views(case, &c0, |a, b, c| {
                         assert!(gemm_with(
                             kernel,
@@ -933,30 +915,34 @@ mod tests {
         }
     }
 
+    /// Blockings of a few tiles, several inner blocks: every blocking path of `kernel`.
+    fn small_blockings(kernel: Kernel) -> [Blocking; 3] {
+        let (mr, nr) = (kernel.mr(), kernel.nr());
+        [
+            Blocking {
+                kc: 1,
+                mc: mr,
+                nc: nr,
+            },
+            Blocking {
+                kc: 7,
+                mc: 2 * mr,
+                nc: 3 * nr,
+            },
+            Blocking {
+                kc: 64,
+                mc: mr,
+                nc: 4 * nr,
+            },
+        ]
+    }
+
     #[test]
     fn fast_mode_matches_the_naive_product_at_every_blocking() {
         let mut pack = [0.0f32; 8192];
         for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
-            let (mr, nr) = (kernel.mr(), kernel.nr());
             for case in cases() {
-                let blockings = [
-                    Blocking {
-                        kc: 1,
-                        mc: mr,
-                        nc: nr,
-                    },
-                    Blocking {
-                        kc: 7,
-                        mc: 2 * mr,
-                        nc: 3 * nr,
-                    },
-                    Blocking {
-                        kc: 64,
-                        mc: mr,
-                        nc: 4 * nr,
-                    },
-                ];
-                for bl in blockings {
+                for bl in small_blockings(kernel) {
                     let c0 = values(4096, 5);
                     let got = with_views(case, &c0, |a, b, c| {
                         assert!(gemm_with(
