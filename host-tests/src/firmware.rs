@@ -17,10 +17,7 @@ pub fn path(name: &str) -> PathBuf {
 /// A raw little-endian `x, y, z` f32 cloud of the firmware's data (`ref.f32`, `src.f32`).
 pub fn points(name: &str) -> Vec<[f32; 3]> {
     let bytes = std::fs::read(path(name)).unwrap();
-    bytemuck::pod_collect_to_vec::<u8, f32>(&bytes)
-        .chunks_exact(3)
-        .map(|c| [c[0], c[1], c[2]])
-        .collect()
+    crate::golden::points(&bytemuck::pod_collect_to_vec::<u8, f32>(&bytes))
 }
 
 /// The trained `speal-micro` blob.

@@ -127,14 +127,7 @@ fn main() {
     let model = Model::open(blob.as_slice()).unwrap();
     assert_eq!(*model.config(), config);
     let inputs = Golden::case(case).npz("inputs");
-    let pts = |name: &str| -> Vec<Point> {
-        inputs
-            .get(name)
-            .f32()
-            .chunks_exact(3)
-            .map(|c| [c[0], c[1], c[2]])
-            .collect()
-    };
+    let pts = |name: &str| speal_host_tests::golden::points(inputs.get(name).f32());
     let (r, s) = (pts("ref_points_raw"), pts("src_points_raw"));
     let cap = Capacity::for_points(r.len().max(s.len()) as u32);
     let n = allocations(&model, &cap, &s, &r);

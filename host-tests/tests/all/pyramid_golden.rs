@@ -418,14 +418,7 @@ fn full_build_matches_the_golden_pyramid() {
         let inputs = Golden::case(case).npz("inputs");
         let g = GoldenPyramid::load(&inputs, l);
         let gv = g.view();
-        let raw = |name: &str| -> Vec<Point> {
-            inputs
-                .get(name)
-                .f32()
-                .chunks_exact(3)
-                .map(|c| [c[0], c[1], c[2]])
-                .collect()
-        };
+        let raw = |name: &str| speal_host_tests::golden::points(inputs.get(name).f32());
         let (ref_raw, src_raw) = (raw("ref_points_raw"), raw("src_points_raw"));
         let cap = Capacity::for_points(ref_raw.len().max(src_raw.len()) as u32);
         let end = pyramid::build::bytes(&config, &cap);
