@@ -2,7 +2,7 @@
 # Trains, or resumes, the LiDAR models on the synthetic KITTI-like and cross-source training
 # sets: `speal-lidar` (run `speal`) and its GeoTransformer ablation
 # `geotransformer-lidar` (run `geo`), same data, options and seed; gravity-aligned rotation
-# augmentation (any heading, tilts within 5°), at most 8 000 points per cloud (the training
+# augmentation (headings within ±$HEADING°, tilts within 5°), at most 8 000 points per cloud (the training
 # step's budget is measured there). Both runs restarted from step 0 when the layout became
 # the present one (backbone init 8, patches of 32: a step under 2 s).
 #
@@ -31,6 +31,11 @@ LR=${LR:-5e-4}
 # lines record it). The superpoint features did not learn invariance to any heading within the
 # CPU budget, while without the heading draw they separate within a few hundred steps.
 HEADING=${HEADING:-45}
+# Validation registers with LGR's acceptance radius of the run's config.json: 0.6 m (KITTI's)
+# until steps 4 143 (SPEAL) and 5 230 (ablation) of the present runs, 2.0 m since (edited in
+# both config.json files; models/calibrate.sh measured it on held-out pairs, and the presets
+# carry it now). The radius does not enter the losses: it changes what validation measures
+# and which checkpoint is kept as best.
 
 preset() {
     case $1 in

@@ -1,7 +1,9 @@
 //! Pyramid and KPConv-FPN backbone of the full KITTI layout (random weights of the official
 //! shapes) on the benchmark pair (2 × 18.5k points, neighbour limits [55, 52, 47, 43, 52]).
 //!
-//! Budget (issue: pyramid and backbone): core backbone ≤ 1.5 s on one thread.
+//! Budgets: core backbone ≤ 1.5 s on one thread (issue: pyramid and backbone), and at least
+//! 130 GFLOP/s on the official FLOP count (issue: performance; one core's f32 peak is 160
+//! GFLOP/s with AVX-512, about half that with AVX2 + FMA alone).
 
 use std::time::{Duration, Instant};
 
@@ -15,6 +17,7 @@ use speal_exporter::import::{StateDict, TensorData};
 use speal_trainer::reference::{self, burn::tensor::Tensor};
 
 const BACKBONE_BUDGET_S: f64 = 1.5;
+const BACKBONE_BUDGET_GFLOPS: f64 = 130.0;
 
 fn bench(c: &mut Criterion) {
     let config = ModelConfig::geotransformer_kitti();
@@ -127,7 +130,8 @@ fn bench(c: &mut Criterion) {
     );
     println!(
         "pyramid {t_pyr:.3} s (official 0.34 s); backbone {t_bb:.3} s (official 7.56 s, budget {BACKBONE_BUDGET_S} s: {}); \
-         {:.1} GFLOP counted as the official code ({:.1} KPConv + {:.1} linear) → {:.1} GFLOP/s",
+         {:.1} GFLOP counted as the official code ({:.1} KPConv + {:.1} linear) → {:.1} GFLOP/s \
+         (budget ≥ {BACKBONE_BUDGET_GFLOPS}: {})",
         if t_bb <= BACKBONE_BUDGET_S {
             "within"
         } else {
@@ -136,7 +140,12 @@ fn bench(c: &mut Criterion) {
         (kp + lin) / 1e9,
         kp / 1e9,
         lin / 1e9,
-        (kp + lin) / 1e9 / t_bb
+        (kp + lin) / 1e9 / t_bb,
+        if (kp + lin) / 1e9 / t_bb >= BACKBONE_BUDGET_GFLOPS {
+            "within"
+        } else {
+            "UNDER"
+        },
     );
     println!(
         "reference (burn) backbone {t_ref:.3} s in the same run: core is {:.1}× faster",

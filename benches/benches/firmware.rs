@@ -6,12 +6,17 @@
 //! Budget (issue: embedded): ≤ 1.68 · 10⁹ guest instructions per registration, i.e. 10 s at
 //! 168 MHz (an STM32F4-class Cortex-M4F) if every instruction took one cycle; QEMU counts
 //! instructions, not cycles, so this is an estimate (flash wait states and multi-cycle FPU
-//! operations make real cycles higher, the M7's dual issue lower). Skipped, with a message,
-//! where qemu-system-arm or arm-none-eabi-gcc is not installed.
+//! operations make real cycles higher, the M7's dual issue lower). Issue: performance: at least
+//! 2× fewer guest instructions than with the portable GEMM kernel that the packed one replaced
+//! (1.534 · 10⁹ for the Rust firmware, 1.541 · 10⁹ for the C one, same boards and preset), i.e.
+//! a budget of half those. Skipped, with a message, where qemu-system-arm or arm-none-eabi-gcc
+//! is not installed.
 
 use std::process::Command;
 
 const BUDGET_INSTRUCTIONS: f64 = 1.68e9;
+/// Guest instructions per registration with the portable GEMM kernel, per firmware language.
+const PORTABLE_KERNEL: [(&str, f64); 2] = [("rust", 1.534e9), ("c", 1.541e9)];
 const CLOCKS_MHZ: [(&str, f64); 2] = [("Cortex-M4F", 168.0), ("Cortex-M7", 216.0)];
 
 fn main() {
@@ -52,8 +57,24 @@ fn main() {
             .iter()
             .map(|(core, mhz)| format!("{:.1} s at {mhz} MHz ({core})", total / (mhz * 1e6)))
             .collect();
+        let fewer = PORTABLE_KERNEL
+            .iter()
+            .find(|(l, _)| lang.eq_ignore_ascii_case(l))
+            .map(|(_, before)| {
+                format!(
+                    "; {:.2}× fewer than the portable kernel's {:.3}e9 (budget ≥ 2×: {})",
+                    before / total,
+                    before / 1e9,
+                    if before / total >= 2.0 {
+                        "within"
+                    } else {
+                        "UNDER"
+                    }
+                )
+            })
+            .unwrap_or_default();
         println!(
-            "firmware {lang} {board}: {:.3}e9 guest instructions per registration (budget {:.2}e9: {}); {}",
+            "firmware {lang} {board}: {:.3}e9 guest instructions per registration (budget {:.2}e9: {}){fewer}; {}",
             total / 1e9,
             BUDGET_INSTRUCTIONS / 1e9,
             if total <= BUDGET_INSTRUCTIONS {

@@ -2,10 +2,12 @@
 //! official shapes), with the skeleton branch off (`geotransformer-kitti`) and on
 //! (`speal-kitti`).
 //!
-//! Budget (issue: registration): ≤ 2.0 s end to end on one thread, workspace ≤ 64 MiB at a
-//! capacity of 2 × 20k input points, levels shrinking by 5/2 (`Capacity::geometric_ratio(20_000,
-//! 5, 2)`, the subsampling of LiDAR scans: 2.27–2.64× per level on this pair; weights read in
-//! place, not counted). The summary prints both and the workspace this input needs, then runs the burn
+//! Budgets (issue: performance): end to end ≤ 1.0 s for `geotransformer-kitti` and ≤ 1.1 s for
+//! `speal-kitti` on one thread, workspace ≤ 48 MiB for both at a capacity of 2 × 20k input
+//! points, levels shrinking by 5/2 (`Capacity::geometric_ratio(20_000, 5, 2)`, the subsampling
+//! of LiDAR scans: 2.27–2.64× per level on this pair; weights read in place, not counted); and
+//! the whole `speal register` process on the pair, loading included, ≤ 1.3 s (the tool of this
+//! build, `target/release/speal` or `$SPEAL_BIN`; skipped when it is absent). The summary prints both and the workspace this input needs, then runs the burn
 //! reference (`speal_trainer::reference::Reference::register`, the same weights) once per setup
 //! on the same pair and prints its time and the ratio core / reference. The reference is slow
 //! (minutes for the full layouts); `SPEAL_BENCH_NO_REFERENCE` skips it, and
@@ -22,8 +24,10 @@ use speal_exporter::blob::{AlignedBytes, SplitMix64, blob_from_fn};
 use speal_exporter::import::{StateDict, TensorData};
 use speal_trainer::reference::{Reference, plain_device};
 
-const BUDGET_S: f64 = 2.0;
-const BUDGET_BYTES: usize = 64 << 20;
+/// (setup, end-to-end budget in seconds).
+const BUDGET_S: [(&str, f64); 2] = [("geotransformer_kitti", 1.0), ("speal_kitti", 1.1)];
+const BUDGET_BYTES: usize = 48 << 20;
+const PROCESS_BUDGET_S: f64 = 1.3;
 
 /// Random weights of `config`'s shapes ([`SplitMix64::scaled_values`]) as a blob and as the
 /// state dict the reference loads.
@@ -104,11 +108,15 @@ fn bench(c: &mut Criterion) {
         }
         runs.sort_by(f64::total_cmp);
         let planned = workspace_bytes(config, &cap);
+        let budget_s = BUDGET_S
+            .iter()
+            .find(|(n, _)| n == name)
+            .map_or(f64::INFINITY, |b| b.1);
         println!(
-            "{name}: {:.3} s median of 3 (budget {BUDGET_S} s: {}), {} correspondences, {} inliers; \
+            "{name}: {:.3} s median of 3 (budget {budget_s} s: {}), {} correspondences, {} inliers; \
              workspace at 2×20k points (levels ÷5/2) {planned} B (budget {BUDGET_BYTES} B: {}); with levels halving {} B",
             runs[1],
-            if runs[1] <= BUDGET_S {
+            if runs[1] <= budget_s {
                 "within"
             } else {
                 "OVER"
@@ -122,6 +130,19 @@ fn bench(c: &mut Criterion) {
             },
             workspace_bytes(config, &Capacity::geometric(20_000, 2)),
         );
+        if *name == "geotransformer_kitti"
+            && let Some(t) = process_seconds(blob)
+        {
+            println!(
+                "{name}: speal register process {t:.3} s median of 3, loading included (budget \
+                 {PROCESS_BUDGET_S} s: {})",
+                if t <= PROCESS_BUDGET_S {
+                    "within"
+                } else {
+                    "OVER"
+                }
+            );
+        }
         if !with_reference || only.as_deref().is_some_and(|o| o != *name) {
             continue;
         }
@@ -142,6 +163,52 @@ fn bench(c: &mut Criterion) {
             Err(e) => println!("{name}: burn reference failed after {elapsed:.1} s: {e}"),
         }
     }
+}
+
+/// The whole `speal register` process on the bench pair with `blob` as its model: the median
+/// wall time of 3 runs, loading, workspace fitting and output included (`None` when the tool
+/// of this build is absent).
+fn process_seconds(blob: &AlignedBytes) -> Option<f64> {
+    let tool = std::env::var_os("SPEAL_BIN").map_or_else(
+        || std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/release/speal"),
+        std::path::PathBuf::from,
+    );
+    if !tool.is_file() {
+        println!(
+            "speal register process: {} is absent (cargo build --release -p speal-cli, or set SPEAL_BIN)",
+            tool.display()
+        );
+        return None;
+    }
+    let dir = std::env::temp_dir().join(format!("speal-bench-register-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).ok()?;
+    let model = dir.join("model.speal");
+    std::fs::write(&model, blob.as_slice()).ok()?;
+    let mut runs = [0.0f64; 3];
+    for t in runs.iter_mut() {
+        let t0 = Instant::now();
+        let out = std::process::Command::new(&tool)
+            .arg("register")
+            .arg("--model")
+            .arg(&model)
+            .arg(speal_benches::bench_data("src.npy"))
+            .arg(speal_benches::bench_data("ref.npy"))
+            .arg("--json")
+            .arg(dir.join("out.json"))
+            .output()
+            .ok()?;
+        *t = t0.elapsed().as_secs_f64();
+        if !out.status.success() {
+            println!(
+                "speal register process failed: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            return None;
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    runs.sort_by(f64::total_cmp);
+    Some(runs[1])
 }
 
 criterion_group!(benches, bench);

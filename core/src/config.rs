@@ -421,7 +421,10 @@ impl ModelConfig {
     /// N_k 8: a stereo frustum of 3–20 m holds only 25–35 superpoints, and SEM needs at least
     /// N_s); patches of 32 points on the 0.6 m fine level (the optimal transport of a training
     /// step costs a quarter of 64-point patches). Neighbour limits are placeholders until
-    /// calibrated on training data (facts §1.7).
+    /// calibrated on training data (facts §1.7). LGR accepts correspondences within 2.0 m, not
+    /// KITTI's 0.6 m: calibrated on held-out pairs (`models/calibrate.sh`), where the trained
+    /// LiDAR models' dense correspondences (inlier ratio ~0.1 at 1 m) registered 50 % of
+    /// `kitti` pairs at 0.6 m and 92 % at 2.0 m.
     pub const fn speal_lidar() -> ModelConfig {
         let mut c = Self::speal_kitti();
         c.backbone.num_stages = 6;
@@ -440,6 +443,7 @@ impl ModelConfig {
         c.skeleton.num_correspondences = 16;
         c.skeleton.num_kept = 8;
         c.matching.num_points_in_patch = 32;
+        c.registration.acceptance_radius = 2.0;
         c
     }
 
