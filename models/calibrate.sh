@@ -16,7 +16,7 @@
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 SPEAL=${SPEAL:-$ROOT/target/release/speal}
-RADII=${RADII:-0.6 1.0 1.5 2.0 3.0}
+RADII=${RADII:-0.6 1.0 1.5 2.0 3.0 4.0 6.0}
 [ $# -eq 2 ] || { sed -n '2,16p' "$0"; exit 2; }
 run=$(cd "$1" && pwd)
 dest=$2
@@ -25,8 +25,14 @@ DATA=${DATA:-$ROOT/target/calibrate/data}
 mkdir -p "$OUT"
 
 for setting in kitti kitti-cs; do
-    [ -f "$DATA/$setting/manifest.json" ] ||
-        "$SPEAL" synth --setting $setting --split val --pairs 40 --seed 1 -o "$DATA/$setting" >&2
+    # Generated aside and moved in whole, so that runs of this script side by side never read a
+    # half-written split.
+    if [ ! -f "$DATA/$setting/manifest.json" ]; then
+        tmp=$DATA/.$setting.$$
+        "$SPEAL" synth --setting $setting --split val --pairs 40 --seed 1 -o "$tmp" >&2
+        mkdir -p "$DATA"
+        mv -T "$tmp" "$DATA/$setting" 2>/dev/null || rm -rf "$tmp"
+    fi
 done
 
 checkpoints=(best "$run/best.safetensors")

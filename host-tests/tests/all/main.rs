@@ -4,6 +4,7 @@ mod backbone_golden;
 mod backbone_props;
 mod blob_format;
 mod c_abi;
+mod default_model;
 mod heading_search;
 mod hostile_clouds;
 mod matching_golden;
