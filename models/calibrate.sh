@@ -29,8 +29,8 @@ for setting in kitti kitti-cs; do
     # half-written split.
     if [ ! -f "$DATA/$setting/manifest.json" ]; then
         tmp=$DATA/.$setting.$$
-        "$SPEAL" synth --setting $setting --split val --pairs 40 --seed 1 -o "$tmp" >&2
         mkdir -p "$DATA"
+        "$SPEAL" synth --setting $setting --split val --pairs 40 --seed 1 -o "$tmp" >&2
         mv -T "$tmp" "$DATA/$setting" 2>/dev/null || rm -rf "$tmp"
     fi
 done

@@ -422,10 +422,10 @@ impl ModelConfig {
     /// N_s); patches of 32 points on the 0.6 m fine level (the optimal transport of a training
     /// step costs a quarter of 64-point patches). Neighbour limits are placeholders until
     /// calibrated on training data (facts §1.7). LGR accepts correspondences within 2.0 m, not
-    /// KITTI's 0.6 m: calibrated on held-out pairs (`models/calibrate.sh`), where the trained
-    /// LiDAR models' dense correspondences (inlier ratio ~0.1 at 1 m) registered 50 % of
-    /// `kitti` pairs at 0.6 m and 92 % at 2.0 m (the ablation at step 5 000). The shipped blobs
-    /// carry the radius calibrated for their own checkpoint (models/default/MODEL_CARD.md).
+    /// KITTI's 0.6 m: calibrated on held-out pairs (`models/calibrate.sh`), where the ablation's
+    /// dense correspondences at step 5 000 (inlier ratio ~0.1 at 1 m) registered 50 % of `kitti`
+    /// pairs at 0.6 m and 92 % at 2.0 m. The shipped blobs carry the radius calibrated for their
+    /// own checkpoint (models/default/MODEL_CARD.md).
     pub const fn speal_lidar() -> ModelConfig {
         let mut c = Self::speal_kitti();
         c.backbone.num_stages = 6;
