@@ -6,8 +6,15 @@
 # step's budget is measured there). Both runs restarted from step 0 when the layout became
 # the present one (backbone init 8, patches of 32: a step under 2 s).
 #
+# The run `speal-warm` is the SPEAL model warm-started from the ablation at step 9 555 (the
+# pack of commit 8fa95d1): backbone, transformer and matching copied, the SEM and `proj_s` fresh,
+# the skeleton embedding at zero (`speal train --init-from`), the layout and neighbour limits of
+# run `speal`, a fresh Adam; the ablation trains on from the same step beside it, so that both
+# have had the same steps at every point of the comparison.
+#
 #   models/train-lidar.sh data                 generate the data into $DATA (deterministic)
-#   models/train-lidar.sh speal|geo [--resume] train in $RUNS/<run> (one thread each: run both)
+#   models/train-lidar.sh speal|geo|speal-warm [--resume]
+#                                              train in $RUNS/<run> (one thread each: run two)
 #   models/train-lidar.sh pack speal|geo       a compact copy of the run (f16 weights, bf16 Adam
 #                                              moments, log) into models/runs/, to commit
 #   models/train-lidar.sh unpack speal|geo     the reverse, before a --resume on a new machine
@@ -41,7 +48,8 @@ preset() {
     case $1 in
     speal) echo speal-lidar ;;
     geo) echo geotransformer-lidar ;;
-    *) echo "unknown run $1 (speal or geo)" >&2; exit 2 ;;
+    speal-warm) echo speal-lidar ;;
+    *) echo "unknown run $1 (speal, geo or speal-warm)" >&2; exit 2 ;;
     esac
 }
 
@@ -72,9 +80,15 @@ json.dump({"format": "speal-dataset/1", "setting": "kitti",
 PY
     done
     ;;
-speal | geo)
+speal | geo | speal-warm)
     run=$1; shift
-    exec "$SPEAL" train --preset "$(preset $run)" --dataset "$DATA/train" --val "$DATA/val" \
+    model=(--preset "$(preset $run)")
+    if [ $run = speal-warm ] && [ "${1:-}" != --resume ]; then
+        init=$RUNS/geo-9555.safetensors
+        [ -f "$init" ] || { mkdir -p "$RUNS"; git -C "$ROOT" show 8fa95d1:models/runs/geo/checkpoint/weights.safetensors > "$init"; }
+        model=(--config "$ROOT/models/runs/speal/config.json" --no-calibrate --init-from "$init")
+    fi
+    exec "$SPEAL" train "${model[@]}" --dataset "$DATA/train" --val "$DATA/val" \
         --out "$RUNS/$run" --steps 100000 --point-limit 8000 --lr "$LR" --decay-epochs 4 \
         --rotation gravity --max-tilt-deg 5 --max-heading-deg "$HEADING" \
         --checkpoint-minutes 10 --val-every 500 --val-limit 24 --quiet "$@"

@@ -79,6 +79,12 @@ pub struct TrainArgs {
     /// blocks), and expects pairs within it.
     #[arg(long, default_value_t = 180.0)]
     max_heading_deg: f64,
+    /// Start from these trained weights (.safetensors or .pth) instead of the seeded initial
+    /// state: every tensor of the model they hold (same shape) is copied, the others are
+    /// initialised as usual, except the skeleton-aware embedding, which starts at zero, so a
+    /// SPEAL model started from its GeoTransformer ablation begins as that network.
+    #[arg(long, value_name = "WEIGHTS", conflicts_with = "resume")]
+    init_from: Option<PathBuf>,
     /// Keep the configuration's neighbour limits instead of calibrating them on the data.
     #[arg(long)]
     no_calibrate: bool,
@@ -238,6 +244,7 @@ fn run_inner(a: &TrainArgs) -> Result<i32, String> {
         checkpoint_every_s: a.checkpoint_minutes * 60.0,
         validate_every: a.val_every,
         val_limit: a.val_limit,
+        init_from: a.init_from.clone(),
         progress: !a.quiet,
     };
     let interrupt = Arc::new(AtomicBool::new(false));

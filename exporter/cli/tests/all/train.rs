@@ -150,4 +150,41 @@ fn train_resume_eval_and_export() {
         ],
     ));
     assert!(std::fs::metadata(&blob).unwrap().len() > 1000);
+
+    // A new run warm-started from the trained weights starts from them (every tensor loaded).
+    let warm = dir.path().join("warm");
+    let init = |from: &Path| {
+        speal(
+            &[
+                "train",
+                "--steps",
+                "1",
+                "--quiet",
+                "--no-calibrate",
+                "--point-limit",
+                "2500",
+            ],
+            &[
+                Path::new("--config"),
+                &run.join("config.json"),
+                Path::new("--dataset"),
+                &data,
+                Path::new("--out"),
+                &warm,
+                Path::new("--init-from"),
+                from,
+            ],
+        )
+    };
+    ok(&init(&run.join("best.safetensors")));
+    let log = std::fs::read_to_string(warm.join("log.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+    let trained = speal_exporter::import::read_safetensors(&run.join("best.safetensors")).unwrap();
+    assert_eq!(first["loaded"], trained.len(), "{log}");
+    assert_eq!(first["fresh"], serde_json::json!([]), "{log}");
+    // A file that holds no weights is refused with its name.
+    let out = init(&run.join("config.json"));
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("config.json"), "{err}");
 }

@@ -191,6 +191,74 @@ pub fn initial_state(config: &ModelConfig, seed: u64) -> Result<StateDict, speal
     Ok(state)
 }
 
+/// Prefix of the skeleton-aware structure embedding's projections (spec §3.2).
+const SKELETON_EMBEDDING: &str = "transformer.skeleton_embedding.";
+
+/// What [`warm_state`] took from the trained weights and what it initialised.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct WarmStart {
+    /// Tensors copied from the trained weights.
+    pub loaded: usize,
+    /// Tensors of the model the trained weights lack, initialised as [`initial_state`] does.
+    pub fresh: Vec<String>,
+    /// Tensors the trained weights lack that start at zero (the skeleton embedding's).
+    pub zeroed: Vec<String>,
+    /// Tensors of the trained weights that the model has no use for.
+    pub unused: Vec<String>,
+}
+
+/// The initial state dict of `config` warm-started from `trained`: every tensor that `trained`
+/// holds under the same key is copied (its shape must match), the others are initialised from
+/// `seed` as [`initial_state`] does — except the skeleton-aware structure embedding's
+/// projections (`proj_d`, `proj_a`, spec §3.2), which start at zero when `trained` lacks them.
+///
+/// With a zero embedding `r^s = 0`, so the skeleton term of every self-attention score is
+/// constant along a row and the skeleton-aware positional encoding `E′` vanishes: a SPEAL
+/// model warm-started from its GeoTransformer ablation starts as that network with the
+/// skeleton points as extra tokens, and the skeleton branch is learnt on top of it. Gradients
+/// reach the projections from the first step through `E′` (cross layers) and `proj_s`.
+pub fn warm_state(
+    config: &ModelConfig,
+    seed: u64,
+    trained: &StateDict,
+) -> Result<(StateDict, WarmStart), String> {
+    let mut state = initial_state(config, seed).map_err(|e| e.to_string())?;
+    let mut report = WarmStart::default();
+    let mut mismatched = Vec::new();
+    for (name, t) in state.tensors.iter_mut() {
+        match trained.get(name) {
+            Some(src) if src.shape == t.shape => {
+                t.values.clone_from(&src.values);
+                report.loaded += 1;
+            }
+            Some(src) => mismatched.push(format!("{name} {:?} (model {:?})", src.shape, t.shape)),
+            None if name.starts_with(SKELETON_EMBEDDING) => {
+                t.values.iter_mut().for_each(|v| *v = 0.0);
+                report.zeroed.push(name.clone());
+            }
+            None => report.fresh.push(name.clone()),
+        }
+    }
+    if !mismatched.is_empty() {
+        return Err(format!(
+            "{} tensor(s) of the trained weights have another shape than this model's (a \
+             different layout): {}",
+            mismatched.len(),
+            mismatched.join(", ")
+        ));
+    }
+    if report.loaded == 0 {
+        return Err("the trained weights hold none of this model's tensors".into());
+    }
+    report.unused = trained
+        .tensors
+        .keys()
+        .filter(|k| state.get(k).is_none())
+        .cloned()
+        .collect();
+    Ok((state, report))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -252,5 +320,48 @@ mod tests {
         let win = t("transformer.in_proj.weight").shape[1] as f32;
         assert!(b.values.iter().all(|v| v.abs() <= 1.0 / win.sqrt()));
         assert!(b.values.iter().any(|&v| v != 0.0));
+    }
+    #[test]
+    fn warm_state_copies_the_ablation_and_zeroes_the_skeleton_embedding() {
+        let speal = Preset::SpealTiny.config();
+        let mut geo = speal.clone();
+        geo.skeleton.num_skeleton = 0;
+        let trained = initial_state(&geo, 11).unwrap();
+        let (w, report) = warm_state(&speal, 3, &trained).unwrap();
+        let fresh = initial_state(&speal, 3).unwrap();
+        assert_eq!(report.loaded, trained.len());
+        assert!(report.unused.is_empty());
+        for (name, t) in &w.tensors {
+            if let Some(src) = trained.get(name) {
+                assert_eq!(t, src, "{name}");
+            } else if name.starts_with(SKELETON_EMBEDDING) {
+                assert!(t.values.iter().all(|&v| v == 0.0), "{name}");
+                assert!(report.zeroed.contains(name));
+            } else {
+                assert_eq!(t, fresh.get(name).unwrap(), "{name}");
+                assert!(report.fresh.contains(name));
+            }
+        }
+        assert_eq!(report.zeroed.len(), 4);
+        assert!(report.fresh.iter().any(|n| n.starts_with("sem.")));
+        assert!(report.fresh.iter().any(|n| n.ends_with("proj_s.weight")));
+        // The reverse direction leaves the skeleton tensors unused.
+        let (_, back) = warm_state(&geo, 3, &w).unwrap();
+        assert_eq!(back.loaded, trained.len());
+        assert_eq!(back.unused.len(), w.len() - trained.len());
+    }
+
+    #[test]
+    fn warm_state_refuses_another_layout() {
+        let speal = Preset::SpealTiny.config();
+        let mut trained = initial_state(&speal, 1).unwrap();
+        let t = trained
+            .tensors
+            .get_mut("transformer.in_proj.weight")
+            .unwrap();
+        t.shape[0] += 1;
+        let err = warm_state(&speal, 1, &trained).unwrap_err();
+        assert!(err.contains("transformer.in_proj.weight"), "{err}");
+        assert!(warm_state(&speal, 1, &StateDict::default()).is_err());
     }
 }

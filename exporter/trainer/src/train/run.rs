@@ -23,11 +23,11 @@ use speal_exporter::dataset::augment::{Augmentation, training_sample};
 use speal_exporter::dataset::{Dataset, Pair};
 use speal_exporter::eval::Report;
 use speal_exporter::eval::run::{Engine, EvalOptions, evaluate};
-use speal_exporter::import::{StateDict, write_safetensors};
+use speal_exporter::import::{StateDict, read_checkpoint, write_safetensors};
 
 use super::adam::{AdamConfig, AdamState};
 use super::checkpoint::{self, Best, Checkpoint, RunState};
-use super::init::initial_state;
+use super::init::{initial_state, warm_state};
 use super::params::param_keys;
 use super::step::{StepOutput, train_step};
 
@@ -51,6 +51,10 @@ pub struct TrainOptions {
     pub validate_every: u64,
     /// Validation pairs at most (0: all).
     pub val_limit: usize,
+    /// Trained weights (`.safetensors` or `.pth`) a new run starts from instead of the seeded
+    /// initial state ([`warm_state`]: e.g. a SPEAL model from its GeoTransformer ablation).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<PathBuf>,
     /// Show a progress bar.
     #[serde(skip)]
     pub progress: bool,
@@ -212,10 +216,29 @@ pub fn train(
         )?;
         (c.weights, c.adam, c.state)
     } else {
-        let w = initial_state(config, opts.seed).map_err(|e| TrainError::Model(e.to_string()))?;
+        let (w, warm) = match &opts.init_from {
+            None => (
+                initial_state(config, opts.seed).map_err(|e| TrainError::Model(e.to_string()))?,
+                None,
+            ),
+            Some(path) => {
+                let trained = read_checkpoint(path)
+                    .map_err(|e| TrainError::Model(format!("{}: {e}", path.display())))?;
+                let (w, report) = warm_state(config, opts.seed, &trained)
+                    .map_err(|e| TrainError::Model(format!("{}: {e}", path.display())))?;
+                (w, Some(report))
+            }
+        };
         write_json(&run_file(run, "config.json"), config)?;
         write_json(&run_file(run, "train.json"), opts)?;
         let _ = std::fs::remove_file(run_file(run, "log.jsonl"));
+        if let (Some(path), Some(r)) = (&opts.init_from, warm) {
+            log_line(
+                &run_file(run, "log.jsonl"),
+                &json!({"init_from": path, "step": 0, "loaded": r.loaded, "fresh": r.fresh,
+                        "zeroed": r.zeroed, "unused": r.unused}),
+            )?;
+        }
         let s = RunState {
             step: 0,
             adam_steps: 0,

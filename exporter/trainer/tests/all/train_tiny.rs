@@ -86,6 +86,7 @@ fn options(steps: u64, lr: f64) -> TrainOptions {
         checkpoint_every_s: 1e9,
         validate_every: 1 << 40,
         val_limit: 0,
+        init_from: None,
         progress: false,
     }
 }
