@@ -324,7 +324,7 @@ mod tests {
     #[test]
     fn warm_state_copies_the_ablation_and_zeroes_the_skeleton_embedding() {
         let speal = Preset::SpealTiny.config();
-        let mut geo = speal.clone();
+        let mut geo = speal;
         geo.skeleton.num_skeleton = 0;
         let trained = initial_state(&geo, 11).unwrap();
         let (w, report) = warm_state(&speal, 3, &trained).unwrap();
