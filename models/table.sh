@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The comparison table of the model card and the README: RR, RRE, RTE, IR and time per pair of
 # SPEAL, its GeoTransformer ablation and the classical baseline (FPFH + RANSAC) on the test splits
-# of the three synthetic settings (20 pairs each, seed 0) and on the real 3DMatch pairs of
-# ../shared/data/3dmatch.
+# of the three synthetic settings (20 pairs each, seed 0), on the real 3DMatch pairs of
+# ../shared/data/3dmatch and on the KITTI-size bench pair of ../shared/data/bench (18.5k points a
+# cloud, the full size the engine's benchmarks register; KITTI's thresholds).
 #
 #   models/table.sh SPEAL.speal GEO.speal     reports into $OUT (JSON), the table on stdout
 #
@@ -57,6 +58,23 @@ json.dump({"format": "speal-dataset/1", "setting": "3dmatch",
           open(f"{dst}/manifest.json", "w"), indent=1)
 PY
 datasets+=(3dmatch)
+# The bench pair as a one-pair speal-dataset/1 folder (its gt.npy: a 4 × 4 little-endian f32).
+python3 - "$SHARED/data/bench" "$OUT/data/bench" <<'PY'
+import json, os, struct, sys
+src, dst = sys.argv[1], sys.argv[2]
+os.makedirs(dst, exist_ok=True)
+raw = open(f"{src}/gt.npy", "rb").read()
+header = struct.unpack("<H", raw[8:10])[0]
+assert b"'<f4'" in raw[10:10 + header] and b"(4, 4)" in raw[10:10 + header], "gt.npy: not a 4x4 f32"
+g = struct.unpack("<16f", raw[10 + header:10 + header + 64])
+rel = lambda f: os.path.relpath(os.path.join(src, f), dst)
+rows = [{"id": "bench", "ref": rel("ref.npy"), "src": rel("src.npy"),
+         "transform": [list(map(float, g[4 * i:4 * i + 4])) for i in range(4)]}]
+json.dump({"format": "speal-dataset/1", "setting": "kitti",
+           "thresholds": {"rre_deg": 5.0, "rte_m": 2.0}, "pairs": rows},
+          open(f"{dst}/manifest.json", "w"), indent=1)
+PY
+datasets+=(bench)
 
 for d in "${datasets[@]}"; do
     headings=${HEADINGS:-1}

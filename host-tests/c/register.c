@@ -1,18 +1,22 @@
 /* Firmware-style C consumer of speal_register: static buffers only, no malloc.
- * Usage: register (BLOB | --default) SRC.f32 REF.f32   (raw little-endian x,y,z float triples)
+ * Usage: register (BLOB | --default) SRC.f32 REF.f32 [REPEATS]
+ *        (clouds: raw little-endian x,y,z float triples)
  * `--default` uses the model embedded in libspeal.a (feature default-model; compile with
  * -DSPEAL_WITH_DEFAULT_MODEL).
  * Prints `key=value` lines (floats as C99 hex, exact) that the Rust test compares with the
- * Rust API. */
+ * Rust API. With REPEATS > 0 it then registers the pair REPEATS times more and prints the
+ * fastest wall-clock time of one call as `repeat_s` (the no_std-versus-std benchmark). */
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
+#include <time.h>
 
 #include "speal.h"
 #ifdef SPEAL_WITH_DEFAULT_MODEL
 #include "speal_default_model.h"
 #endif
 
-#define BLOB_MAX (16u * 1024u * 1024u)
+#define BLOB_MAX (128u * 1024u * 1024u)
 #define POINTS_MAX 40000u
 #define WORKSPACE_MAX (1024u * 1024u * 1024u)
 #define CORR_MAX 65536u
@@ -40,8 +44,8 @@ static size_t read_file(const char *path, void *buf, size_t max) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 4) {
-        fprintf(stderr, "usage: %s (BLOB | --default) SRC REF\n", argv[0]);
+    if (argc != 4 && argc != 5) {
+        fprintf(stderr, "usage: %s (BLOB | --default) SRC REF [REPEATS]\n", argv[0]);
         return 2;
     }
     const uint8_t *model_bytes = blob;
@@ -141,5 +145,23 @@ int main(int argc, char **argv) {
         same &= u[i] == 0xab;
     }
     printf("result_untouched=%d\n", same);
+
+    long repeats = argc == 5 ? strtol(argv[4], NULL, 10) : 0;
+    double best = -1.0;
+    out.max_correspondences = CORR_MAX;
+    for (long k = 0; k < repeats; k++) {
+        struct timespec t0, t1;
+        timespec_get(&t0, TIME_UTC);
+        rc = speal_register(model, &cap, workspace, bytes, src, n_src, ref, n_ref, &out, &res);
+        timespec_get(&t1, TIME_UTC);
+        if (rc != SPEAL_OK) {
+            return 1;
+        }
+        double s = (double)(t1.tv_sec - t0.tv_sec) + 1e-9 * (double)(t1.tv_nsec - t0.tv_nsec);
+        best = best < 0.0 || s < best ? s : best;
+    }
+    if (repeats > 0) {
+        printf("repeat_s=%.6f\n", best);
+    }
     return 0;
 }
