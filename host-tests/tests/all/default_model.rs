@@ -30,20 +30,19 @@ struct Shipped {
 }
 
 const SHIPPED: [Shipped; 2] = [
-    // kitti 000 and 009; kitti-cs 005, 006 and 008. Near: kitti-cs 000 (RRE 5.20°, failed) and
-    // 008 (RRE 4.66°).
+    // kitti but 001, 003 and 009; kitti-cs but 002. None within 10 % of a threshold.
     Shipped {
         path: "models/default/speal-lidar.speal",
         num_skeleton: 16,
-        registered: [2, 3],
-        near_threshold: 2,
+        registered: [7, 9],
+        near_threshold: 0,
     },
-    // All of kitti 000–009; kitti-cs but 002 and 007. Near: kitti-cs 001 (RRE 4.91°).
+    // All of kitti 000–009; kitti-cs but 004. None within 10 % of a threshold.
     Shipped {
         path: "models/geotransformer-lidar.speal",
         num_skeleton: 0,
-        registered: [10, 8],
-        near_threshold: 1,
+        registered: [10, 9],
+        near_threshold: 0,
     },
 ];
 
