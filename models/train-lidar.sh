@@ -84,7 +84,8 @@ speal | geo | speal-warm)
     run=$1; shift
     model=(--preset "$(preset $run)")
     if [ $run = speal-warm ] && [ "${1:-}" != --resume ]; then
-        init=$RUNS/geo-9555.safetensors
+        # Named relative to the working directory: the run's log and train.json record it.
+        init=$(realpath --relative-to=. "$RUNS")/geo-9555.safetensors
         [ -f "$init" ] || { mkdir -p "$RUNS"; git -C "$ROOT" show 8fa95d1:models/runs/geo/checkpoint/weights.safetensors > "$init"; }
         model=(--config "$ROOT/models/runs/speal/config.json" --no-calibrate --init-from "$init")
     fi
