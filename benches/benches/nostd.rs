@@ -15,8 +15,9 @@
 //! summary says which variant meets it. The three give the same transform up to the kernels'
 //! summation (the fused kernels round once per multiply-add), printed as the largest
 //! difference of its 16 entries (with random weights the registration is arbitrary, and that
-//! rounding may pick another hypothesis: only the trained model's difference means anything). Skipped, with a message, without a C compiler; the shipped
-//! model's rows are skipped where it is absent.
+//! rounding may pick another hypothesis: only the trained model's difference means anything).
+//! Skipped, with a message, without a C compiler; the shipped model's rows are skipped where it
+//! is absent.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
