@@ -284,16 +284,16 @@ mod tests {
         let flat = Capacity::for_points(20_000);
         let lidar = Capacity::geometric_ratio(20_000, 5, 2);
         let pinned: [(Preset, usize, usize); 10] = [
-            (Preset::GeoTransformerKitti, 1_037_882_112, 63_018_240),
-            (Preset::GeoTransformer3DMatch, 555_137_280, 58_178_560),
-            (Preset::SpealKitti, 1_037_882_112, 64_410_880),
-            (Preset::GeoTransformerKittiSmall, 278_432_832, 20_018_176),
-            (Preset::GeoTransformer3DMatchSmall, 134_317_504, 17_003_008),
-            (Preset::SpealKittiSmall, 275_188_352, 20_018_176),
-            (Preset::SpealLidar, 280_254_720, 17_437_504),
-            (Preset::GeoTransformerLidar, 285_071_680, 15_543_104),
-            (Preset::SpealTiny, 139_976_000, 15_255_552),
-            (Preset::SpealMicro, 119_459_008, 13_136_704),
+            (Preset::GeoTransformerKitti, 1_035_916_032, 61_052_160),
+            (Preset::GeoTransformer3DMatch, 554_875_136, 55_874_816),
+            (Preset::SpealKitti, 1_035_916_032, 61_279_488),
+            (Preset::GeoTransformerKittiSmall, 267_694_848, 19_526_656),
+            (Preset::GeoTransformer3DMatchSmall, 134_251_968, 16_757_248),
+            (Preset::SpealKittiSmall, 267_694_848, 19_526_656),
+            (Preset::SpealLidar, 278_414_848, 15_051_584),
+            (Preset::GeoTransformerLidar, 278_414_848, 15_051_584),
+            (Preset::SpealTiny, 139_657_984, 15_009_792),
+            (Preset::SpealMicro, 119_393_472, 12_258_816),
         ];
         for (p, at_flat, at_lidar) in pinned {
             let c = p.config();
@@ -309,7 +309,7 @@ mod tests {
         const LIDAR: Capacity = Capacity::geometric_ratio(20_000, 5, 2);
         const KITTI: usize = workspace_bytes(&Preset::SpealKitti.config(), &LIDAR);
         const SMALL: usize = workspace_bytes(&Preset::SpealKittiSmall.config(), &LIDAR);
-        assert_eq!((KITTI, SMALL), (64_410_880, 20_018_176));
+        assert_eq!((KITTI, SMALL), (61_279_488, 19_526_656));
     }
 
     /// A capacity whose workspace exceeds the address space is refused with a typed error (on
@@ -331,8 +331,8 @@ mod tests {
         let mut empty = Arena::<0>::new();
         #[cfg(target_pointer_width = "64")]
         {
-            assert_eq!(checked_workspace_bytes(&kitti, &big), Some(5_179_642_112));
-            assert_eq!(checked_workspace_bytes(&dm, &big), Some(2_749_697_280));
+            assert_eq!(checked_workspace_bytes(&kitti, &big), Some(5_177_676_032));
+            assert_eq!(checked_workspace_bytes(&dm, &big), Some(2_749_435_136));
             for p in Preset::ALL {
                 let c = p.config();
                 for cap in [huge, dense] {
@@ -347,7 +347,7 @@ mod tests {
                 Workspace::new(empty.as_mut_slice(), &kitti, &big).err(),
                 Some(Error::CapacityExceeded {
                     what: Resource::Bytes,
-                    needed: 5_179_642_112,
+                    needed: 5_177_676_032,
                     capacity: 0
                 })
             );
@@ -359,7 +359,7 @@ mod tests {
             assert_eq!(workspace_bytes(&kitti, &big), usize::MAX);
             assert_eq!(checked_workspace_bytes(&kitti, &big), None);
             // Below 4 GiB but above `isize::MAX`: exact, and still no slice can hold it.
-            assert_eq!(workspace_bytes(&dm, &big), 2_749_697_280);
+            assert_eq!(workspace_bytes(&dm, &big), 2_749_435_136);
             assert_eq!(checked_workspace_bytes(&dm, &big), None);
             for p in Preset::ALL {
                 let c = p.config();

@@ -246,13 +246,13 @@ pub fn run(
             };
             let init = config.backbone.init_dim as usize;
             steps.at(layout::STEM_STEP)?;
-            let [inp, stem, nb, g, rs, wd, st] = steps.get([
+            let [inp, stem, nb, g, rs, pk, st] = steps.get([
                 Kind::Input,
                 Kind::Stem,
                 Kind::Neighbors(0),
                 Kind::Gathered(0, 3),
                 layout::ROW_SUMS,
-                layout::WIDEN,
+                layout::PACK,
                 layout::STATS,
             ])?;
             let input = typed::<f32>(inp)?
@@ -284,7 +284,7 @@ pub fn run(
             let mut kp = KpScratch {
                 gathered: typed(g)?,
                 row_sums: typed(rs)?,
-                widen: typed(wd)?,
+                pack: typed(pk)?,
             };
             ops::kpconv(&args, input, out, &mut kp)?;
             let stats = typed::<f64>(st)?;
@@ -393,8 +393,8 @@ fn residual(
     // Shortcut into the destination: max-pool (strided), identity, or the projection.
     steps.at(block_step(s, b, 0))?;
     if !in_place {
-        let [xb, db, tb, wd, st] =
-            steps.get([x_kind, dst_kind, table_kind, layout::WIDEN, layout::STATS])?;
+        let [xb, db, tb, pk, st] =
+            steps.get([x_kind, dst_kind, table_kind, layout::PACK, layout::STATS])?;
         let x = typed::<f32>(xb)?.get(..ns * c_in).ok_or(Error::Internal)?;
         let dst = typed::<f32>(db)?
             .get_mut(..nq * c_out)
@@ -414,7 +414,7 @@ fn residual(
                 dst.copy_from_slice(&x[..nq * c_in]);
             }
             (Some(u), false) => {
-                let widen = typed::<f32>(wd)?;
+                let pack = typed::<f32>(pk)?;
                 linear(
                     &x[..nq * c_in],
                     nq,
@@ -423,7 +423,7 @@ fn residual(
                     &u.mlp.bias,
                     c_out,
                     dst,
-                    widen,
+                    pack,
                 )?;
                 if let Some(n) = &u.norm {
                     group_norm(dst, c_out, groups, &n.weight, &n.bias, typed(st)?)?;
@@ -439,15 +439,15 @@ fn residual(
     // unary1 on the supports.
     steps.at(block_step(s, b, 1))?;
     {
-        let [xb, ub, wd, st] =
-            steps.get([x_kind, Kind::Unary1(sb, bb), layout::WIDEN, layout::STATS])?;
+        let [xb, ub, pk, st] =
+            steps.get([x_kind, Kind::Unary1(sb, bb), layout::PACK, layout::STATS])?;
         let x = typed::<f32>(xb)?.get(..ns * c_in).ok_or(Error::Internal)?;
         let u1 = typed::<f32>(ub)?
             .get_mut(..ns * mid)
             .ok_or(Error::Internal)?;
-        let widen = typed::<f32>(wd)?;
+        let pack = typed::<f32>(pk)?;
         let un = &w.unary1;
-        linear(x, ns, c_in, &un.mlp.weight, &un.mlp.bias, mid, u1, widen)?;
+        linear(x, ns, c_in, &un.mlp.weight, &un.mlp.bias, mid, u1, pack)?;
         if let Some(n) = &un.norm {
             group_norm(u1, mid, groups, &n.weight, &n.bias, typed(st)?)?;
         }
@@ -457,13 +457,13 @@ fn residual(
     // KPConv supports → queries, then norm_conv + LeakyReLU.
     steps.at(block_step(s, b, 2))?;
     {
-        let [ub, kb, tb, g, rs, wd, st] = steps.get([
+        let [ub, kb, tb, g, rs, pk, st] = steps.get([
             Kind::Unary1(sb, bb),
             Kind::Conv(sb, bb),
             table_kind,
             Kind::Gathered(sb, bb),
             layout::ROW_SUMS,
-            layout::WIDEN,
+            layout::PACK,
             layout::STATS,
         ])?;
         let u1 = typed::<f32>(ub)?.get(..ns * mid).ok_or(Error::Internal)?;
@@ -485,7 +485,7 @@ fn residual(
         let mut scratch = KpScratch {
             gathered: typed(g)?,
             row_sums: typed(rs)?,
-            widen: typed(wd)?,
+            pack: typed(pk)?,
         };
         ops::kpconv(&args, u1, kp, &mut scratch)?;
         let nc = &w.norm_conv;
@@ -495,20 +495,20 @@ fn residual(
 
     // unary2 (no activation), added to the shortcut in the destination.
     steps.at(block_step(s, b, 3))?;
-    let [kb, yb, db, wd, st] = steps.get([
+    let [kb, yb, db, pk, st] = steps.get([
         Kind::Conv(sb, bb),
         Kind::Unary2(sb, bb),
         dst_kind,
-        layout::WIDEN,
+        layout::PACK,
         layout::STATS,
     ])?;
     let kp = typed::<f32>(kb)?.get(..nq * mid).ok_or(Error::Internal)?;
     let y = typed::<f32>(yb)?
         .get_mut(..nq * c_out)
         .ok_or(Error::Internal)?;
-    let widen = typed::<f32>(wd)?;
+    let pack = typed::<f32>(pk)?;
     let u2 = &w.unary2;
-    linear(kp, nq, mid, &u2.mlp.weight, &u2.mlp.bias, c_out, y, widen)?;
+    linear(kp, nq, mid, &u2.mlp.weight, &u2.mlp.bias, c_out, y, pack)?;
     if let Some(n) = &u2.norm {
         group_norm(y, c_out, groups, &n.weight, &n.bias, typed(st)?)?;
     }
@@ -549,7 +549,7 @@ fn decoder(
             build_table(steps, Kind::Upsampling(sb), levels[s], levels[s + 1], r, 1)?;
     }
     {
-        let [fb, zb, wd] = steps.get([Kind::Features(sb + 1), Kind::Coarse(sb), layout::WIDEN])?;
+        let [fb, zb, pk] = steps.get([Kind::Features(sb + 1), Kind::Coarse(sb), layout::PACK])?;
         let f = typed::<f32>(fb)?.get(..nc * c_up).ok_or(Error::Internal)?;
         let z = typed::<f32>(zb)?
             .get_mut(..nc * out)
@@ -558,28 +558,17 @@ fn decoder(
             col0: 0,
             ld: k_total,
         };
-        let widen = typed::<f32>(wd)?;
-        ops::matmul_weight(
-            f,
-            nc,
-            c_up,
-            &u.mlp.weight,
-            layout,
-            out,
-            z,
-            out,
-            false,
-            widen,
-        )?;
+        let pack = typed::<f32>(pk)?;
+        ops::matmul_weight(f, nc, c_up, &u.mlp.weight, layout, out, z, out, false, pack)?;
     }
 
     steps.at(decoder_step(config, s, 1))?;
-    let [fb, zb, ub, tb, wd, st] = steps.get([
+    let [fb, zb, ub, tb, pk, st] = steps.get([
         Kind::Features(sb),
         Kind::Coarse(sb),
         Kind::Upsampling(sb),
         layout::TILE,
-        layout::WIDEN,
+        layout::PACK,
         layout::STATS,
     ])?;
     let f = typed::<f32>(fb)?;
@@ -592,7 +581,7 @@ fn decoder(
         nc,
     )?;
     let tile = typed::<f32>(tb)?;
-    let widen = typed::<f32>(wd)?;
+    let pack = typed::<f32>(pk)?;
     if f.len() < nq * c_skip.max(out) {
         return Err(Error::Internal);
     }
@@ -620,7 +609,7 @@ fn decoder(
             y,
             out,
             false,
-            widen,
+            pack,
         )?;
         for (i, row) in y.chunks_exact_mut(out).enumerate() {
             let n = up.row(r0 + i).first().copied().unwrap_or(up.pad);

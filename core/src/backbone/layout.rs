@@ -18,10 +18,10 @@
 use crate::arena::Capacity;
 use crate::arena::size::{pad, prod};
 use crate::backbone::ops::KPCONV_CHUNK;
-use crate::backbone::plan::{WIDEN_COLS, decoder_out, feature_width, max_kpconv_in, max_linear_in};
+use crate::backbone::plan::{decoder_out, feature_width};
 use crate::config::{MAX_STAGES, ModelConfig};
 use crate::error::{Error, Resource, Result};
-use crate::linalg::dense::scratch_floats;
+use crate::linalg::PACK_LEN;
 
 const F32: usize = 4;
 const IDX: usize = 4;
@@ -71,9 +71,9 @@ pub enum Kind {
 pub const ROW_SUMS: Kind = Kind::Shared(0);
 /// GroupNorm statistics (f64).
 pub const STATS: Kind = Kind::Shared(1);
-/// The GEMM scratch: the packing panels, then weights widened from f16
-/// ([`crate::linalg::dense::split_scratch`]).
-pub const WIDEN: Kind = Kind::Shared(2);
+/// The GEMM's packing panels ([`crate::linalg::PACK_LEN`] floats; f16 weights are widened as
+/// they are packed).
+pub const PACK: Kind = Kind::Shared(2);
 /// The decoder's fine-product tile.
 pub const TILE: Kind = Kind::Shared(3);
 /// Voxel keys of the grid subsampling, then the radius search's support entries.
@@ -238,7 +238,6 @@ const fn buffers(c: &ModelConfig, cap: &Capacity, head: usize, tables: bool) -> 
     let k = c.backbone.kernel_size as usize;
     let end = backbone_end(c);
     let mut p = Plan::empty();
-    let widest_k = max(prod(&[k, max_kpconv_in(c)]), max_linear_in(c));
     let mut widest_out = 0;
     let mut s = 1;
     while s + 1 < l {
@@ -256,7 +255,7 @@ const fn buffers(c: &ModelConfig, cap: &Capacity, head: usize, tables: bool) -> 
     let shared = [
         prod(&[n(cap, 0), F32]),
         prod(&[2, c.stage_channels(l - 1), 8]),
-        prod(&[scratch_floats(prod(&[WIDEN_COLS, widest_k])), F32]),
+        prod(&[PACK_LEN, F32]),
         prod(&[TILE_ROWS, widest_out, F32]),
         prod(&[t, np, 8]),
         prod(&[t, np, 8]),
@@ -387,8 +386,9 @@ impl Plan {
     }
 
     /// Greedy placement in three orders, keeping the smallest arena: largest first, largest
-    /// size × lifetime first, and the head first then largest first (ties in list order). Each
-    /// buffer goes to the lowest aligned offset free of every placed buffer it meets.
+    /// size × lifetime first, and the buffers live at the head's step (the kept features)
+    /// first, then the head, then largest first (ties in list order). Each buffer goes to the
+    /// lowest aligned offset free of every placed buffer it meets.
     const fn place(&mut self) {
         let mut best = *self;
         let mut rule = 0;
@@ -403,18 +403,25 @@ impl Plan {
         *self = best;
     }
 
-    /// Sort key of buffer `i` under `rule`, in u64: size × lifetime exceeds 32 bits for
-    /// buffers that do not, and the order (hence the plan) must be the same on every target.
-    const fn key(&self, i: usize, rule: usize) -> u64 {
+    /// Sort key of buffer `i` under `rule` (`head_at`: the head's step), in u64: size ×
+    /// lifetime exceeds 32 bits for buffers that do not, and the order (hence the plan) must be
+    /// the same on every target.
+    const fn key(&self, i: usize, rule: usize, head_at: u16) -> u64 {
         let b = &self.buffers[i];
         let size = b.padded() as u64;
         match rule {
             0 => size,
             1 => size.saturating_mul((b.last - b.first) as u64 + 1),
-            _ => match b.kind {
-                Kind::Head => u64::MAX,
-                _ => size,
-            },
+            // The buffers the head lives beside (largest first), then the head, then the rest:
+            // so the head fills the room the backbone's peak leaves above the kept features.
+            _ => {
+                let kept = b.first <= head_at && head_at <= b.last;
+                match b.kind {
+                    Kind::Head => u64::MAX >> 1,
+                    _ if kept => (u64::MAX >> 1) + size,
+                    _ => size,
+                }
+            }
         }
     }
 
@@ -424,10 +431,18 @@ impl Plan {
         let mut padded = [0usize; MAX_BUFFERS];
         let mut keys = [0u64; MAX_BUFFERS];
         let mut order = [0usize; MAX_BUFFERS];
+        let mut head_at = u16::MAX;
+        let mut i = 0;
+        while i < count {
+            if let Kind::Head = self.buffers[i].kind {
+                head_at = self.buffers[i].first;
+            }
+            i += 1;
+        }
         let mut i = 0;
         while i < count {
             padded[i] = self.buffers[i].padded();
-            keys[i] = self.key(i, rule);
+            keys[i] = self.key(i, rule, head_at);
             order[i] = i;
             i += 1;
         }

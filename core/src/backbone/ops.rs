@@ -115,8 +115,8 @@ pub struct KpScratch<'s> {
     pub gathered: &'s mut [f32],
     /// Per-support feature sums (≥ support count).
     pub row_sums: &'s mut [f32],
-    /// f16 widening buffer.
-    pub widen: &'s mut [f32],
+    /// The GEMM packing panels.
+    pub pack: &'s mut [f32],
 }
 
 /// Query rows processed per GEMM in [`kpconv`].
@@ -232,7 +232,7 @@ pub fn kpconv(
             o,
             cout,
             false,
-            scratch.widen,
+            scratch.pack,
         )?;
         for (row, &dv) in o.chunks_exact_mut(cout).zip(&divisor[..rows]) {
             for (j, v) in row.iter_mut().enumerate() {

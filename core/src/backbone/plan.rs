@@ -1,11 +1,7 @@
 //! Widths the backbone's memory plan ([`crate::backbone::layout`]) is sized by.
 
 use crate::arena::Capacity;
-use crate::arena::size::prod;
 use crate::config::ModelConfig;
-
-/// Columns of a weight block widened from f16 at a time.
-pub const WIDEN_COLS: usize = 64;
 
 const fn max(a: usize, b: usize) -> usize {
     if a > b { a } else { b }
@@ -28,19 +24,6 @@ pub const fn feature_width(c: &ModelConfig, s: usize) -> usize {
     } else {
         c.stage_channels(s)
     }
-}
-
-/// Widest KPConv input.
-pub const fn max_kpconv_in(c: &ModelConfig) -> usize {
-    max(
-        c.backbone.input_dim as usize,
-        c.stage_channels(c.num_stages() - 1) / 4,
-    )
-}
-
-/// Widest linear-layer input (decoder: 3·c_{L−2} ≤ 3·c_{L−1}/2; unary layers ≤ c_{L−1}).
-pub const fn max_linear_in(c: &ModelConfig) -> usize {
-    prod(&[3, c.stage_channels(c.num_stages() - 2)])
 }
 
 /// Bytes of the arena the standalone [`crate::backbone::forward`] takes (tables given).

@@ -31,10 +31,31 @@
 
 use super::kernels::{Kernel, MAX_MR, MAX_TILE, Sliver, Store};
 
+/// An element type a product's `B` operand may be stored in: f32, or f16 widened as it is
+/// packed (the blob's f16 weights, read in place, need no widened copy).
+pub trait Elem: Copy + core::fmt::Debug {
+    /// The value as f32 (exact: every f16 is an f32).
+    fn widen(self) -> f32;
+}
+
+impl Elem for f32 {
+    #[inline(always)]
+    fn widen(self) -> f32 {
+        self
+    }
+}
+
+impl Elem for half::f16 {
+    #[inline(always)]
+    fn widen(self) -> f32 {
+        self.to_f32()
+    }
+}
+
 /// A read-only strided matrix view: element (i, j) is `data[i·rs + j·cs]`.
 #[derive(Debug, Clone, Copy)]
-pub struct MatRef<'a> {
-    data: &'a [f32],
+pub struct MatRef<'a, T: Elem = f32> {
+    data: &'a [T],
     rows: usize,
     cols: usize,
     rs: usize,
@@ -62,9 +83,9 @@ fn fits(len: usize, rows: usize, cols: usize, rs: usize, cs: usize) -> bool {
     matches!(last, Some(l) if l < len) && rs <= isize::MAX as usize && cs <= isize::MAX as usize
 }
 
-impl<'a> MatRef<'a> {
+impl<'a, T: Elem> MatRef<'a, T> {
     /// A strided view; `None` when an element would fall outside `data`.
-    pub fn new(data: &'a [f32], rows: usize, cols: usize, rs: usize, cs: usize) -> Option<Self> {
+    pub fn new(data: &'a [T], rows: usize, cols: usize, rs: usize, cs: usize) -> Option<Self> {
         fits(data.len(), rows, cols, rs, cs).then_some(MatRef {
             data,
             rows,
@@ -75,7 +96,7 @@ impl<'a> MatRef<'a> {
     }
 
     /// A row-major `rows × cols` view of `data[..rows·cols]`.
-    pub fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Option<Self> {
+    pub fn row_major(data: &'a [T], rows: usize, cols: usize) -> Option<Self> {
         Self::new(data, rows, cols, cols, 1)
     }
 
@@ -224,10 +245,10 @@ impl Blocking {
 /// packed blocks in `pack` (its contents on entry do not matter; [`PACK_LEN`] floats give the
 /// full blocking). `false` (and nothing computed) when the shapes disagree. With `beta = 0`,
 /// `c` is overwritten (NaNs in it are not propagated).
-pub fn gemm(
+pub fn gemm<T: Elem>(
     alpha: f32,
     a: MatRef<'_>,
-    b: MatRef<'_>,
+    b: MatRef<'_, T>,
     beta: f32,
     c: &mut MatMut<'_>,
     pack: &mut [f32],
@@ -241,13 +262,13 @@ pub fn gemm(
 /// unpacked [`gemm_reference`]). `false` when the shapes disagree, the kernel is not
 /// available, or `pack` is shorter than the blocking takes.
 #[allow(clippy::too_many_arguments)]
-pub fn gemm_with(
+pub fn gemm_with<T: Elem>(
     kernel: Kernel,
     mode: Mode,
     blocking: Option<Blocking>,
     alpha: f32,
     a: MatRef<'_>,
-    b: MatRef<'_>,
+    b: MatRef<'_, T>,
     beta: f32,
     c: &mut MatMut<'_>,
     pack: &mut [f32],
@@ -313,12 +334,12 @@ pub fn gemm_with(
 /// (zero-padded); another `A` is packed block by block. `B` is packed once per (`nc`, `kc`)
 /// block and shared by every row block.
 #[allow(clippy::too_many_arguments)]
-fn gemm_fast(
+fn gemm_fast<T: Elem>(
     kernel: Kernel,
     bl: Blocking,
     alpha: f32,
     a: &MatRef<'_>,
-    b: &MatRef<'_>,
+    b: &MatRef<'_, T>,
     beta: f32,
     c: &mut MatMut<'_>,
     apack: &mut [f32],
@@ -435,8 +456,16 @@ fn scale(beta: f32, c: &mut MatMut<'_>) {
 }
 
 /// Packs `b[pc..pc+kc, jc..jc+nc]` into slivers of `nr` columns (`kc · nr` floats each, step
-/// by step), zero-padding the last sliver.
-fn pack_b(b: &MatRef<'_>, pc: usize, kc: usize, jc: usize, nc: usize, nr: usize, out: &mut [f32]) {
+/// by step), widened to f32, zero-padding the last sliver.
+fn pack_b<T: Elem>(
+    b: &MatRef<'_, T>,
+    pc: usize,
+    kc: usize,
+    jc: usize,
+    nc: usize,
+    nr: usize,
+    out: &mut [f32],
+) {
     for (q, sliver) in out
         .chunks_exact_mut(kc * nr)
         .take(nc.div_ceil(nr))
@@ -452,7 +481,7 @@ fn pack_b(b: &MatRef<'_>, pc: usize, kc: usize, jc: usize, nc: usize, nr: usize,
             for jj in 0..w {
                 let s = (j0 + jj) * b.cs + pc;
                 for (dst, &x) in sliver.chunks_exact_mut(nr).zip(&b.data[s..s + kc]) {
-                    dst[jj] = x;
+                    dst[jj] = x.widen();
                 }
             }
             continue;
@@ -460,10 +489,12 @@ fn pack_b(b: &MatRef<'_>, pc: usize, kc: usize, jc: usize, nc: usize, nr: usize,
         for (p, dst) in sliver.chunks_exact_mut(nr).enumerate() {
             let row = (pc + p) * b.rs;
             if b.cs == 1 {
-                dst[..w].copy_from_slice(&b.data[row + j0..row + j0 + w]);
+                for (d, &x) in dst[..w].iter_mut().zip(&b.data[row + j0..row + j0 + w]) {
+                    *d = x.widen();
+                }
             } else {
                 for (jj, d) in dst[..w].iter_mut().enumerate() {
-                    *d = b.data[row + (j0 + jj) * b.cs];
+                    *d = b.data[row + (j0 + jj) * b.cs].widen();
                 }
             }
             dst[w..].fill(0.0);
@@ -590,13 +621,19 @@ fn macro_tile(
 /// bit): `c ← beta·c` (`0` when `beta = 0`), then `c_ij += (alpha·a_ip)·b_pj` for increasing
 /// `p`. For views whose shapes agree (checked by [`gemm_with`]); used when the packing scratch
 /// is shorter than one tile.
-pub fn gemm_reference(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: &mut MatMut<'_>) {
+pub fn gemm_reference<T: Elem>(
+    alpha: f32,
+    a: &MatRef<'_>,
+    b: &MatRef<'_, T>,
+    beta: f32,
+    c: &mut MatMut<'_>,
+) {
     scale(beta, c);
     for i in 0..c.rows {
         for p in 0..a.cols {
             let av = alpha * a.data[i * a.rs + p * a.cs];
             for j in 0..c.cols {
-                c.data[i * c.rs + j * c.cs] += av * b.data[p * b.rs + j * b.cs];
+                c.data[i * c.rs + j * c.cs] += av * b.data[p * b.rs + j * b.cs].widen();
             }
         }
     }
@@ -909,6 +946,60 @@ mod tests {
                     });
                     for (x, y) in got.iter().zip(&reference) {
                         assert_eq!(x.to_bits(), y.to_bits(), "{kernel:?} {bl:?}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// The case's `b` view of `data` (k × n, stored transposed when `case.bt`).
+    fn b_view<'a, T: Elem>(data: &'a [T], case: &Case) -> MatRef<'a, T> {
+        if case.bt {
+            MatRef::row_major(data, case.n, case.k).unwrap().t()
+        } else {
+            MatRef::row_major(data, case.k, case.n).unwrap()
+        }
+    }
+
+    /// An f16 `B` is widened as it is packed: every kernel, mode and blocking gives the bits of
+    /// the same product on the widened f32 copy.
+    #[test]
+    fn f16_b_matches_its_widened_copy_bit_for_bit() {
+        let mut pack = [0.0f32; 8192];
+        for case in cases() {
+            let (m, k, n) = (case.m, case.k, case.n);
+            let a = values(m * k, 1);
+            let mut b16 = [half::f16::ZERO; 4096];
+            let mut b32 = [0.0f32; 4096];
+            for ((h, w), &x) in b16.iter_mut().zip(b32.iter_mut()).zip(&values(k * n, 2)) {
+                *h = half::f16::from_f32(x);
+                *w = h.to_f32();
+            }
+            let av = MatRef::row_major(&a, m, k).unwrap();
+            for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+                let fitted = Blocking::fit(pack.len(), m, k, n, kernel).unwrap();
+                let blockings = core::iter::once(Some(fitted))
+                    .chain(small_blockings(kernel).map(Some))
+                    .chain(core::iter::once(None));
+                for bl in blockings {
+                    for mode in [Mode::Exact, Mode::Fast] {
+                        let mut got = [[0.0f32; 4096]; 2];
+                        for (g, wide) in got.iter_mut().zip([false, true]) {
+                            let mut c = values(m * n, 4);
+                            let mut cv = MatMut::row_major(&mut c, m, n).unwrap();
+                            let ok = if wide {
+                                let bv = b_view(&b32, case);
+                                gemm_with(kernel, mode, bl, 1.5, av, bv, 0.5, &mut cv, &mut pack)
+                            } else {
+                                let bv = b_view(&b16, case);
+                                gemm_with(kernel, mode, bl, 1.5, av, bv, 0.5, &mut cv, &mut pack)
+                            };
+                            assert!(ok);
+                            *g = c;
+                        }
+                        for (x, y) in got[0].iter().zip(&got[1]) {
+                            assert_eq!(x.to_bits(), y.to_bits(), "{kernel:?} {mode:?} {bl:?}");
+                        }
                     }
                 }
             }

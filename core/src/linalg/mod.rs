@@ -4,4 +4,4 @@ pub mod dense;
 pub mod gemm;
 pub mod kernels;
 
-pub use gemm::{MatMut, MatRef, PACK_LEN, gemm, pack_floats};
+pub use gemm::{Elem, MatMut, MatRef, PACK_LEN, gemm, pack_floats};

@@ -2,15 +2,10 @@
 
 use crate::arena::size::prod;
 use crate::arena::{Capacity, Region};
-use crate::backbone::plan::WIDEN_COLS;
 use crate::config::ModelConfig;
-use crate::linalg::dense::scratch_floats;
+use crate::linalg::PACK_LEN;
 
 const F32: usize = 4;
-
-const fn max(a: usize, b: usize) -> usize {
-    if a > b { a } else { b }
-}
 
 /// Number of SEM regions ([`region`] is `Some` below it).
 pub const REGIONS: usize = 8;
@@ -32,17 +27,7 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
         ("skeleton.hidden2", prod(&[n, h2, F32])),
         ("skeleton.weights", prod(&[2, n, ns, F32])),
         ("skeleton.distances", prod(&[n, F32])),
-        (
-            "skeleton.widen",
-            if on {
-                prod(&[
-                    scratch_floats(prod(&[WIDEN_COLS, max(ch, max(h1, h2))])),
-                    F32,
-                ])
-            } else {
-                0
-            },
-        ),
+        ("skeleton.pack", if on { prod(&[PACK_LEN, F32]) } else { 0 }),
     ];
     crate::arena::listed(&list, i)
 }

@@ -5,7 +5,7 @@ use crate::arena::{Capacity, Carver};
 use crate::config::ModelConfig;
 use crate::error::{CloudId, Error, Result};
 use crate::input::Point;
-use crate::linalg::dense::{linear, split_scratch};
+use crate::linalg::dense::linear;
 use crate::linalg::{MatMut, MatRef, gemm};
 use crate::nn::{layer_norm, relu, softmax_strided};
 use crate::skeleton::params::SemWeights;
@@ -51,7 +51,7 @@ pub fn extract<'w>(
     let hidden2 = carver.take::<f32>(elems(4)?)?;
     let wbuf = carver.take::<f32>(elems(5)?)?;
     let dist = carver.take::<f32>(elems(6)?)?;
-    let widen = carver.take::<f32>(elems(7)?)?;
+    let pack = carver.take::<f32>(elems(7)?)?;
     if ns == 0 {
         return Ok(None);
     }
@@ -71,22 +71,13 @@ pub fn extract<'w>(
         let h2b = &mut hidden2[..n * h2];
         let wb = &mut wb[..n * ns];
         // Weight MLP: Linear → LayerNorm → ReLU → Linear → LayerNorm → ReLU → Linear.
-        linear(
-            cloud.feats,
-            n,
-            c,
-            &w.fc1.weight,
-            &w.fc1.bias,
-            h1,
-            h1b,
-            widen,
-        )?;
+        linear(cloud.feats, n, c, &w.fc1.weight, &w.fc1.bias, h1, h1b, pack)?;
         layer_norm(h1b, h1, &w.norm1)?;
         relu(h1b);
-        linear(h1b, n, h1, &w.fc2.weight, &w.fc2.bias, h2, h2b, widen)?;
+        linear(h1b, n, h1, &w.fc2.weight, &w.fc2.bias, h2, h2b, pack)?;
         layer_norm(h2b, h2, &w.norm2)?;
         relu(h2b);
-        linear(h2b, n, h2, &w.fc3.weight, &w.fc3.bias, ns, wb, widen)?;
+        linear(h2b, n, h2, &w.fc3.weight, &w.fc3.bias, ns, wb, pack)?;
         // Convex weights: softmax over the superpoints, per skeleton point (column).
         for j in 0..ns {
             softmax_strided(wb, j, ns, n);
@@ -96,13 +87,13 @@ pub fn extract<'w>(
         let pflat: &[f32] = bytemuck::cast_slice(cloud.points);
         let pm = MatRef::row_major(pflat, n, 3).ok_or(Error::Internal)?;
         let mut sm = MatMut::row_major(pts, ns, 3).ok_or(Error::Internal)?;
-        gemm(1.0, wt, pm, 0.0, &mut sm, split_scratch(widen).0)
+        gemm(1.0, wt, pm, 0.0, &mut sm, pack)
             .then_some(())
             .ok_or(Error::Internal)?;
         // F̂_s = Wᵀ F̂.
         let fm = MatRef::row_major(cloud.feats, n, c).ok_or(Error::Internal)?;
         let mut fsm = MatMut::row_major(fs, ns, c).ok_or(Error::Internal)?;
-        gemm(1.0, wt, fm, 0.0, &mut fsm, split_scratch(widen).0)
+        gemm(1.0, wt, fm, 0.0, &mut fsm, pack)
             .then_some(())
             .ok_or(Error::Internal)?;
         // D_i = min_j ‖p̂_i − s_j‖, R = Wᵀ D (≥ 0: W and D are).
@@ -116,7 +107,7 @@ pub fn extract<'w>(
         }
         let dm = MatRef::row_major(&dist[..n], n, 1).ok_or(Error::Internal)?;
         let mut rm = MatMut::row_major(rad, ns, 1).ok_or(Error::Internal)?;
-        gemm(1.0, wt, dm, 0.0, &mut rm, split_scratch(widen).0)
+        gemm(1.0, wt, dm, 0.0, &mut rm, pack)
             .then_some(())
             .ok_or(Error::Internal)?;
         let wb: &'w [f32] = wb;

@@ -11,7 +11,7 @@
 //! scores are `CROSS_BLOCK × H × L`.
 
 use crate::error::{Error, Result};
-use crate::linalg::dense::{linear, split_scratch};
+use crate::linalg::dense::linear;
 use crate::linalg::{MatMut, MatRef, gemm};
 use crate::model::layers::Linear;
 use crate::nn::{axpy, layer_norm, relu, softmax_fast};
@@ -68,8 +68,8 @@ pub struct AttentionBuffers<'w> {
     pub dist_fold: &'w mut [f32],
     /// Scalar distance tables of one row (`H × DISTANCE_TABLE_ENTRIES`, tabulated mode).
     pub dist_row: &'w mut [f32],
-    /// f16 widening block of the linear layers.
-    pub widen: &'w mut [f32],
+    /// The GEMM packing panels of the linear layers.
+    pub pack: &'w mut [f32],
 }
 
 /// Heads and widths.
@@ -113,7 +113,7 @@ fn output_block(
     x: &mut [f32],
     z: &mut [f32],
     hidden: &mut [f32],
-    widen: &mut [f32],
+    pack: &mut [f32],
 ) -> Result<()> {
     let d = dims.d;
     let x = x.get_mut(..rows * d).ok_or(Error::Internal)?;
@@ -127,7 +127,7 @@ fn output_block(
         &layer.linear.bias,
         d,
         z,
-        widen,
+        pack,
     )?;
     for (zv, &xv) in z.iter_mut().zip(x.iter()) {
         *zv += xv;
@@ -141,7 +141,7 @@ fn output_block(
         &layer.expand.bias,
         2 * d,
         hidden,
-        widen,
+        pack,
     )?;
     relu(hidden);
     linear(
@@ -152,7 +152,7 @@ fn output_block(
         &layer.squeeze.bias,
         d,
         x,
-        widen,
+        pack,
     )?;
     for (xv, &zv) in x.iter_mut().zip(z.iter()) {
         *xv += zv;
@@ -215,13 +215,13 @@ pub fn self_layer(
     let l = geo.len();
     let Dims { d, heads } = dims;
     let dh = dims.dh();
-    let proj = |lin: &Linear<'_>, x: &[f32], out: &mut [f32], widen: &mut [f32]| {
-        linear(x, l, d, &lin.weight, &lin.bias, d, out, widen)
+    let proj = |lin: &Linear<'_>, x: &[f32], out: &mut [f32], pack: &mut [f32]| {
+        linear(x, l, d, &lin.weight, &lin.bias, d, out, pack)
     };
     let xs = x.get(..l * d).ok_or(Error::Internal)?;
-    proj(&layer.proj_q, xs, b.q, b.widen)?;
-    proj(&layer.proj_k, xs, b.k, b.widen)?;
-    proj(&layer.proj_v, xs, b.v, b.widen)?;
+    proj(&layer.proj_q, xs, b.q, b.pack)?;
+    proj(&layer.proj_k, xs, b.k, b.pack)?;
+    proj(&layer.proj_v, xs, b.v, b.pack)?;
     let proj_p = layer.proj_p.as_ref().ok_or(Error::Internal)?;
     let (wp_buf, rest) = b
         .layer_weights
@@ -246,7 +246,7 @@ pub fn self_layer(
             let am = MatRef::row_major(a, d, d).ok_or(Error::Internal)?;
             let wm = MatRef::row_major(ws, d, d).ok_or(Error::Internal)?;
             let mut cm = MatMut::row_major(c_buf, d, d).ok_or(Error::Internal)?;
-            if !gemm(1.0, wm, am, 0.0, &mut cm, split_scratch(&mut *b.widen).0) {
+            if !gemm(1.0, wm, am, 0.0, &mut cm, &mut *b.pack) {
                 return Err(Error::Internal);
             }
             let pe = geo.rho_pe.get(..l * d).ok_or(Error::Internal)?;
@@ -312,10 +312,10 @@ pub fn self_layer(
         skel_basis: &mut *b.skel_basis,
         dist_fold: &mut *b.dist_fold,
         dist_row: &mut *b.dist_row,
-        pack: split_scratch(&mut *b.widen).0,
+        pack: &mut *b.pack,
     };
     self_rows(&rows, geo, emb, &mut rb)?;
-    output_block(layer, dims, l, &b.attn[..l * d], x, b.z, b.hidden, b.widen)
+    output_block(layer, dims, l, &b.attn[..l * d], x, b.z, b.hidden, b.pack)
 }
 
 /// `n` when `gate > 0`, else 0.
@@ -802,7 +802,7 @@ pub fn cross_layer(
     let input = b.attn.get_mut(..lq.max(lm) * d).ok_or(Error::Internal)?;
     let xq_in = xq.get(..lq * d).ok_or(Error::Internal)?;
     sum_into(&mut input[..lq * d], xq_in, e_q.map(|e| &e[..lq * d]));
-    let w = &mut *b.widen;
+    let w = &mut *b.pack;
     linear(
         &input[..lq * d],
         lq,
@@ -839,7 +839,7 @@ pub fn cross_layer(
         b.v,
         w,
     )?;
-    let pack = split_scratch(w).0;
+    let pack = &mut *w;
     let scale = 1.0 / libm::sqrtf(dh as f32);
     let out = b.row_embedding.get_mut(..lq * d).ok_or(Error::Internal)?;
     let q = &b.q[..lq * d];
@@ -877,6 +877,6 @@ pub fn cross_layer(
         xq,
         b.z,
         b.hidden,
-        b.widen,
+        b.pack,
     )
 }

@@ -39,7 +39,7 @@
 use crate::config::{ModelConfig, Reduction};
 use crate::error::{Error, Result};
 use crate::input::Point;
-use crate::linalg::dense::{linear, split_scratch};
+use crate::linalg::dense::linear;
 use crate::linalg::{MatMut, MatRef, gemm};
 use crate::model::layers::Linear;
 use crate::transformer::basis::{BASIS_MAX, Basis, LowRank, nodes_needed};
@@ -589,7 +589,7 @@ pub struct Embedder<'a, 'w> {
     cells: &'w mut [u32],
     fractions: &'w mut [f32],
     exact: ExactBuffers<'w>,
-    widen: &'w mut [f32],
+    pack: &'w mut [f32],
 }
 
 /// Buffers of an [`Embedder`].
@@ -607,8 +607,8 @@ pub struct EmbedderBuffers<'w> {
     pub fractions: &'w mut [f32],
     /// Exact-mode scratch (also the chunk buffer of table building).
     pub exact: ExactBuffers<'w>,
-    /// f16 widening block.
-    pub widen: &'w mut [f32],
+    /// The GEMM packing panels.
+    pub pack: &'w mut [f32],
 }
 
 /// Floats of the table storage for `config` (zero rows are never allocated without a
@@ -631,7 +631,7 @@ fn low_rank_table<'w>(
     div_term: &[f32],
     proj: &Linear<'_>,
     chunk: &mut [f32],
-    widen: &mut [f32],
+    pack: &mut [f32],
     store: &'w mut [f32],
     transposed: bool,
 ) -> Result<Option<LowRank<'w>>> {
@@ -655,7 +655,7 @@ fn low_rank_table<'w>(
         positional_encoding(basis.node(k), div_term, row);
     }
     let nodes = rest.get_mut(..m * d).ok_or(Error::Internal)?;
-    linear(pe, m, d, &proj.weight, &proj.bias, d, nodes, widen)?;
+    linear(pe, m, d, &proj.weight, &proj.bias, d, nodes, pack)?;
     Ok(Some(LowRank { m, phi, nodes }))
 }
 
@@ -703,7 +703,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
             cells,
             fractions,
             exact,
-            widen,
+            pack,
             ..
         } = b;
         let tables = match mode {
@@ -727,13 +727,13 @@ impl<'a, 'w> Embedder<'a, 'w> {
                     proj,
                 };
                 let dist_spec = spec(rho_max, DISTANCE_TABLE_ENTRIES, &e.proj_d);
-                let dist = build_table(&dist_spec, exact.pe, widen, dist_store)?;
+                let dist = build_table(&dist_spec, exact.pe, pack, dist_store)?;
                 let angle_spec = spec(
                     pi * sc.factor_a * (1.0 + 1e-6),
                     ANGLE_TABLE_ENTRIES,
                     &e.proj_a,
                 );
-                let angle = SlopeTable::build(&angle_spec, exact.pe, widen, angle_store)?;
+                let angle = SlopeTable::build(&angle_spec, exact.pe, pack, angle_store)?;
                 let skel = match &weights.skeleton_embedding {
                     Some(s) => {
                         let sa = rest
@@ -744,7 +744,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
                             ANGLE_TABLE_ENTRIES,
                             &s.proj_a,
                         );
-                        Some(build_table(&skel_spec, exact.pe, widen, sa)?)
+                        Some(build_table(&skel_spec, exact.pe, pack, sa)?)
                     }
                     None => None,
                 };
@@ -764,7 +764,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
             cells,
             fractions,
             exact,
-            widen,
+            pack,
         })
     }
 
@@ -854,7 +854,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
         }
         let mut s = s;
         self.rows(geo, i, g, s.as_deref_mut())?;
-        let pack = split_scratch(&mut *self.widen).0;
+        let pack = &mut *self.pack;
         let add = |rows: &[f32], u: &[f32], scores: &mut [f32], pack: &mut [f32]| -> Result<()> {
             let a = MatRef::row_major(rows, l, d).ok_or(Error::Internal)?;
             let b = MatRef::row_major(u, h, d).ok_or(Error::Internal)?.t();
@@ -894,7 +894,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
             self.div_term,
             &se.proj_a,
             self.exact.pe,
-            self.widen,
+            self.pack,
             store,
             false,
         )?;
@@ -914,7 +914,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
             self.div_term,
             &self.weights.embedding.proj_d,
             self.exact.pe,
-            self.widen,
+            self.pack,
             store,
             true,
         )?;
@@ -977,7 +977,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
             &se.proj_d.bias,
             d,
             s,
-            self.widen,
+            self.pack,
         )
     }
 
@@ -999,7 +999,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
         };
         // r^p = proj_d(PE(ρ)) + reduce_m proj_a(PE(θ_m)).
         encode(pe, 0);
-        linear(pe, l, d, &e.proj_d.weight, &e.proj_d.bias, d, g, self.widen)?;
+        linear(pe, l, d, &e.proj_d.weight, &e.proj_d.bias, d, g, self.pack)?;
         for m in 0..sc.k {
             encode(pe, 1 + m);
             let out: &mut [f32] = if m == 0 { acc } else { proj };
@@ -1011,7 +1011,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
                 &e.proj_a.bias,
                 d,
                 out,
-                self.widen,
+                self.pack,
             )?;
             if m > 0 {
                 for (a, &p) in acc.iter_mut().zip(proj.iter()) {
@@ -1040,7 +1040,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
                 &se.proj_d.bias,
                 d,
                 s,
-                self.widen,
+                self.pack,
             )?;
             for x in 0..sc.ks {
                 encode(pe, base + 1 + x);
@@ -1053,7 +1053,7 @@ impl<'a, 'w> Embedder<'a, 'w> {
                     &se.proj_a.bias,
                     d,
                     out,
-                    self.widen,
+                    self.pack,
                 )?;
                 if x > 0 {
                     for (a, &p) in acc.iter_mut().zip(proj.iter()) {

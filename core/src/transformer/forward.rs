@@ -151,7 +151,7 @@ pub fn forward<'w>(
         skel_basis: &mut [],
         dist_fold: &mut [],
         dist_row: &mut [],
-        widen: &mut [],
+        pack: &mut [],
     };
     let skel_angle_basis = take_f32(carver)?;
     ab.skel_basis = take_f32(carver)?;
@@ -181,7 +181,7 @@ pub fn forward<'w>(
         proj: take_f32(carver)?,
         acc: take_f32(carver)?,
     };
-    let widen = take_f32(carver)?;
+    let pack = take_f32(carver)?;
     let feats_buf = take_f32(carver)?;
 
     // Tokens Y = [P̂; S] and X = in_proj([F̂; F̂_s]).
@@ -208,7 +208,7 @@ pub fn forward<'w>(
             &weights.in_proj.bias,
             d,
             &mut x[..n * d],
-            widen,
+            pack,
         )?;
         if let Some(sk) = skeletons {
             let sk = &sk[c];
@@ -224,7 +224,7 @@ pub fn forward<'w>(
                 &weights.in_proj.bias,
                 d,
                 &mut x[n * d..l * d],
-                widen,
+                pack,
             )?;
         }
         observe(Observed::InProj, ids[c], &x[..l * d], d);
@@ -278,7 +278,7 @@ pub fn forward<'w>(
     )?;
     geo_ref.factor_rho(config, div_term, rb_r, rn_r)?;
     geo_src.factor_rho(config, div_term, rb_s, rn_s)?;
-    let (widen_emb, widen_att) = widen.split_at_mut(widen.len() / 2);
+    let (pack_emb, pack_att) = pack.split_at_mut(pack.len() / 2);
     let mut emb = Embedder::new(
         config,
         mode,
@@ -291,12 +291,12 @@ pub fn forward<'w>(
             cells,
             fractions,
             exact,
-            widen: widen_emb,
+            pack: pack_emb,
         },
     )?;
     emb.factor_skeleton_angles(skel_angle_basis)?;
     emb.factor_distances(dist_basis)?;
-    ab.widen = widen_att;
+    ab.pack = pack_att;
 
     // Blocks.
     let (e_ref, e_src) = pos_buf.split_at_mut(pos_buf.len() / 2);
@@ -351,7 +351,7 @@ pub fn forward<'w>(
             &weights.out_proj.bias,
             out_dim,
             f,
-            ab.widen,
+            ab.pack,
         )?;
         observe(Observed::OutProj, ids[c], f, out_dim);
         l2_normalise_rows(f, out_dim);

@@ -4,9 +4,8 @@
 
 use crate::arena::size::{prod, sum};
 use crate::arena::{Capacity, Region};
-use crate::backbone::plan::WIDEN_COLS;
 use crate::config::ModelConfig;
-use crate::linalg::dense::scratch_floats;
+use crate::linalg::PACK_LEN;
 use crate::transformer::attention::CROSS_BLOCK;
 use crate::transformer::basis::BASIS_MAX;
 use crate::transformer::embedding::{
@@ -131,13 +130,9 @@ pub const fn region(c: &ModelConfig, cap: &Capacity, i: usize) -> Option<Region>
         ("transformer.exact.proj", prod(&[l, d, F32])),
         ("transformer.exact.acc", prod(&[l, d, F32])),
         (
-            "transformer.widen",
-            // Two GEMM scratches (embedding, attention): packing panels and f16 block each.
-            prod(&[
-                2,
-                scratch_floats(prod(&[WIDEN_COLS / 2, max(c.coarse_channels(), 2 * d)])),
-                F32,
-            ]),
+            "transformer.pack",
+            // Two GEMM packing scratches (embedding, attention).
+            prod(&[2, PACK_LEN, F32]),
         ),
         (
             "transformer.feats",

@@ -203,7 +203,7 @@ impl<'w> SlopeTable<'w> {
     pub(crate) fn build(
         spec: &TableSpec<'_>,
         chunk: &mut [f32],
-        widen: &mut [f32],
+        pack: &mut [f32],
         store: &'w mut [f32],
     ) -> Result<SlopeTable<'w>> {
         let (n, d) = (spec.n, 2 * spec.div_term.len());
@@ -212,7 +212,7 @@ impl<'w> SlopeTable<'w> {
         }
         let store = store.get_mut(..Self::elems(n, d)).ok_or(Error::Internal)?;
         let (_, upper) = store.split_at_mut(n * d);
-        let grid = build_table(spec, chunk, widen, upper)?.grid;
+        let grid = build_table(spec, chunk, pack, upper)?.grid;
         Ok(SlopeTable {
             grid,
             d,
@@ -299,7 +299,7 @@ pub(crate) struct TableSpec<'a> {
 pub(crate) fn build_table<'w>(
     spec: &TableSpec<'_>,
     chunk: &mut [f32],
-    widen: &mut [f32],
+    pack: &mut [f32],
     data: &'w mut [f32],
 ) -> Result<Table<'w>> {
     let TableSpec {
@@ -329,7 +329,7 @@ pub(crate) fn build_table<'w>(
             &proj.bias,
             d,
             &mut data[t0 * d..t1 * d],
-            widen,
+            pack,
         )?;
         t0 = t1;
     }

@@ -111,15 +111,16 @@ fn threedmatch_small_backbone_matches_official() {
     run("geotransformer_3dmatch_small", DType::F32);
 }
 
-/// f16 blobs are widened block by block; the result equals the f32 path on the same (rounded)
-/// weights up to GEMM blocking order.
+/// f16 weights are widened as the GEMM packs them, with the blocking of the f32 path: the
+/// result equals the f32 path on the same (rounded) weights bit for bit.
 #[test]
 fn f16_weights_match_f32_on_rounded_weights() {
     let case = "geotransformer_3dmatch_small";
     let (f16f, f16c) = run_with(case, DType::F16, true);
     let (f32f, f32c) = run_with(case, DType::F32, true);
+    assert_eq!(f16f.len() + f16c.len(), f32f.len() + f32c.len());
     for (a, b) in f16f.iter().chain(&f16c).zip(f32f.iter().chain(&f32c)) {
-        assert!((a - b).abs() <= 1e-6 * b.abs().max(1.0), "{a} vs {b}");
+        assert_eq!(a.to_bits(), b.to_bits(), "{a} vs {b}");
     }
 }
 

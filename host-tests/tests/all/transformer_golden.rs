@@ -181,7 +181,7 @@ fn embedding_rows_match_official() {
                     vec![0f32; l * d],
                     vec![0f32; l * d],
                 );
-                let mut widen = vec![0f32; 64 * 2 * d];
+                let mut pack = vec![0f32; speal_core::linalg::PACK_LEN];
                 let mut emb = Embedder::new(
                     &config,
                     mode,
@@ -198,7 +198,7 @@ fn embedding_rows_match_official() {
                             proj: &mut proj,
                             acc: &mut acc,
                         },
-                        widen: &mut widen,
+                        pack: &mut pack,
                     },
                 )
                 .unwrap();

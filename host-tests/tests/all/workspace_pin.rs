@@ -14,17 +14,17 @@ const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(),
 #[test]
 fn preset_workspace_bytes_are_pinned() {
     // (preset, levels halving, levels shrinking by 5/2)
-    // KITTI at 5/2: pyramid points 791 808 + the plan 62 226 432, which peaks at level 4's
+    // KITTI at 5/2: pyramid points 791 808 + the plan 60 260 352, which peaks at level 4's
     // second block (the skip features of levels 1–3, level 4's output and unary2 product).
     let pinned: &[(Preset, usize, usize)] = &[
-        (Preset::GeoTransformerKitti, 112_132_160, 63_018_240),
-        (Preset::GeoTransformer3DMatch, 91_508_672, 58_178_560),
-        // The SEM and 64 skeleton tokens: the head fits beside the kept features only 1.4 MB
+        (Preset::GeoTransformerKitti, 110_166_080, 61_052_160),
+        (Preset::GeoTransformer3DMatch, 90_955_456, 55_874_816),
+        // The SEM and 64 skeleton tokens: the head fits beside the kept features only 0.23 MB
         // above the KITTI plan.
-        (Preset::SpealKitti, 112_132_160, 64_410_880),
-        (Preset::GeoTransformerKittiSmall, 31_076_416, 20_018_176),
-        (Preset::GeoTransformer3DMatchSmall, 25_181_312, 17_003_008),
-        (Preset::SpealKittiSmall, 31_523_840, 20_018_176),
+        (Preset::SpealKitti, 110_166_080, 61_279_488),
+        (Preset::GeoTransformerKittiSmall, 29_304_896, 19_526_656),
+        (Preset::GeoTransformer3DMatchSmall, 24_357_760, 16_757_248),
+        (Preset::SpealKittiSmall, 29_304_896, 19_526_656),
     ];
     for &(p, halving, lidar) in pinned {
         let got = (
@@ -37,7 +37,7 @@ fn preset_workspace_bytes_are_pinned() {
         (1..5).map(|s| LIDAR.level(s)).collect::<Vec<_>>(),
         [8_000, 3_200, 1_280, 512]
     );
-    assert_eq!(KITTI_BYTES, 63_018_240);
+    assert_eq!(KITTI_BYTES, 61_052_160);
     for p in [Preset::GeoTransformerKitti, Preset::SpealKitti] {
         assert!(
             workspace_bytes(&p.config(), &LIDAR) <= 64 << 20,
@@ -63,7 +63,7 @@ fn micro_preset_fits_a_microcontroller() {
     };
     assert_eq!(
         (blob.len(), arena, workspace_bytes(&c, &flat)),
-        (317_698, 3_877_696, 14_116_672)
+        (317_698, 3_812_160, 14_051_136)
     );
     assert!(blob.len() <= 1 << 20 && arena <= 12 << 20);
     assert_eq!(workspace::STACK_BUDGET, 128 << 10);
