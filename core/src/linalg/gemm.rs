@@ -952,6 +952,15 @@ mod tests {
         }
     }
 
+    /// On aarch64 the NEON kernel is in the set every test above runs (the CI runs them under
+    /// QEMU's user-mode emulation).
+    #[test]
+    #[cfg(all(not(miri), target_arch = "aarch64"))]
+    fn neon_kernel_is_available_on_aarch64() {
+        assert!(Kernel::Neon.available());
+        assert_eq!(Kernel::detect(), Kernel::Neon);
+    }
+
     /// The case's `b` view of `data` (k × n, stored transposed when `case.bt`).
     fn b_view<'a, T: Elem>(data: &'a [T], case: &Case) -> MatRef<'a, T> {
         if case.bt {

@@ -14,7 +14,7 @@
 //! |---|---|---|---|
 //! | [`Kernel::Avx512`] | 8 × 32 | AVX-512F (`zmm`) | x86-64: at run time with `std`, by `target_feature` without |
 //! | [`Kernel::Avx2`] | 6 × 16 | AVX2 + FMA (`ymm`) | x86-64: at run time with `std`, by `target_feature` without |
-//! | [`Kernel::Neon`] | 8 × 8 | NEON (`q`) | aarch64 |
+//! | [`Kernel::Neon`] | 8 × 8 | NEON (`q`) | aarch64 (tested in CI under QEMU user mode) |
 //! | [`Kernel::Scalar`] | 4 × 4 | f32 scalar (16 accumulators) | everywhere else (Cortex-M4F/M7, i686, Miri) |
 //!
 //! This module is the only place of the GEMM allowed `unsafe`: the SIMD kernels read and
