@@ -10,8 +10,6 @@ use crate::error::{Error, Resource, Result};
 pub const REGION_ALIGN: usize = 64;
 /// Alignment the arena's first byte must have.
 pub const ARENA_ALIGN: usize = 8;
-/// Index type of neighbour tables.
-pub type Index = u32;
 
 /// Size arithmetic of the workspace plan, saturating at `usize::MAX`.
 ///

@@ -41,7 +41,7 @@ pub use crate::pyramid::plan::region as pyramid_region;
 use crate::arena::plan_bytes;
 use crate::arena::size::sum;
 pub use crate::arena::{
-    ARENA_ALIGN, Arena, Capacity, Carver, Index, MICRO_CAPACITY, Phase, REGION_ALIGN, Region,
+    ARENA_ALIGN, Arena, Capacity, Carver, MICRO_CAPACITY, Phase, REGION_ALIGN, Region,
     STACK_BUDGET, listed, size,
 };
 
@@ -284,16 +284,16 @@ mod tests {
         let flat = Capacity::for_points(20_000);
         let lidar = Capacity::geometric_ratio(20_000, 5, 2);
         let pinned: [(Preset, usize, usize); 10] = [
-            (Preset::GeoTransformerKitti, 1_035_916_032, 61_052_160),
+            (Preset::GeoTransformerKitti, 1_031_756_032, 60_945_664),
             (Preset::GeoTransformer3DMatch, 554_875_136, 55_874_816),
-            (Preset::SpealKitti, 1_035_916_032, 61_279_488),
-            (Preset::GeoTransformerKittiSmall, 267_694_848, 19_526_656),
-            (Preset::GeoTransformer3DMatchSmall, 134_251_968, 16_757_248),
-            (Preset::SpealKittiSmall, 267_694_848, 19_526_656),
-            (Preset::SpealLidar, 278_414_848, 15_051_584),
-            (Preset::GeoTransformerLidar, 278_414_848, 15_051_584),
-            (Preset::SpealTiny, 139_657_984, 15_009_792),
-            (Preset::SpealMicro, 119_393_472, 12_258_816),
+            (Preset::SpealKitti, 1_031_756_032, 60_945_664),
+            (Preset::GeoTransformerKittiSmall, 263_534_848, 16_699_648),
+            (Preset::GeoTransformer3DMatchSmall, 134_251_968, 15_503_808),
+            (Preset::SpealKittiSmall, 263_534_848, 16_699_648),
+            (Preset::SpealLidar, 274_254_848, 12_225_600),
+            (Preset::GeoTransformerLidar, 274_254_848, 12_150_528),
+            (Preset::SpealTiny, 139_124_928, 10_609_792),
+            (Preset::SpealMicro, 119_393_472, 12_028_992),
         ];
         for (p, at_flat, at_lidar) in pinned {
             let c = p.config();
@@ -309,7 +309,7 @@ mod tests {
         const LIDAR: Capacity = Capacity::geometric_ratio(20_000, 5, 2);
         const KITTI: usize = workspace_bytes(&Preset::SpealKitti.config(), &LIDAR);
         const SMALL: usize = workspace_bytes(&Preset::SpealKittiSmall.config(), &LIDAR);
-        assert_eq!((KITTI, SMALL), (61_279_488, 19_526_656));
+        assert_eq!((KITTI, SMALL), (60_945_664, 16_699_648));
     }
 
     /// A capacity whose workspace exceeds the address space is refused with a typed error (on

@@ -201,7 +201,7 @@ impl GoldenPyramid {
         let mut v = PyramidView::default();
         fn t(x: &(Vec<u32>, usize, u32)) -> Table<'_> {
             Table {
-                indices: &x.0,
+                indices: speal_core::pyramid::Indices::U32(&x.0),
                 width: x.1,
                 pad: x.2,
             }

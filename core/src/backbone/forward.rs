@@ -19,7 +19,7 @@ use crate::config::{MAX_STAGES, ModelConfig};
 use crate::error::{Error, Resource, Result};
 use crate::input::Point;
 use crate::model::schema::Scope;
-use crate::pyramid::radius::{RadiusScratch, radius_table};
+use crate::pyramid::radius::{RadiusScratch, radius_table_in};
 use crate::pyramid::{Level, PyramidView, Table};
 
 /// Backbone outputs, borrowed from the workspace.
@@ -57,7 +57,7 @@ fn check_capacity(config: &ModelConfig, cap: &Capacity, levels: &[Level<'_>]) ->
 fn table_fits(t: &Table<'_>, queries: usize, supports: usize) -> Result<()> {
     let ok = t.rows() == queries
         && t.pad as usize == supports
-        && t.indices.iter().all(|&i| (i as usize) <= supports);
+        && t.indices.iter().all(|i| (i as usize) <= supports);
     ok.then_some(()).ok_or(Error::Internal)
 }
 
@@ -146,12 +146,8 @@ fn view<'t>(
     if let Some(t) = given {
         return Ok(t);
     }
-    let all: &'t [u32] = typed::<u32>(bytes)?;
-    Ok(Table {
-        indices: all.get(..rows * width).ok_or(Error::Internal)?,
-        width,
-        pad: pad as u32,
-    })
+    let bytes: &'t [u8] = bytes;
+    Table::in_bytes(bytes, rows, width, pad).ok_or(Error::Internal)
 }
 
 /// Builds one table into the buffer `out` with the pyramid scratch of the plan.
@@ -176,15 +172,7 @@ fn build_table(
         points: typed::<Point>(p)?,
         candidates: typed::<u64>(c)?,
     };
-    Ok(radius_table(
-        queries,
-        supports,
-        radius,
-        limit,
-        typed::<u32>(t)?,
-        &mut scratch,
-    )?
-    .width)
+    Ok(radius_table_in(queries, supports, radius, limit, t, &mut scratch)?.width)
 }
 
 /// The backbone over `levels` into the plan of `steps`: the encoder and decoder outputs end
@@ -612,7 +600,7 @@ fn decoder(
             pack,
         )?;
         for (i, row) in y.chunks_exact_mut(out).enumerate() {
-            let n = up.row(r0 + i).first().copied().unwrap_or(up.pad);
+            let n = up.row(r0 + i).first().unwrap_or(up.pad);
             if n != up.pad {
                 let zr = z
                     .get(n as usize * out..(n as usize + 1) * out)

@@ -24,7 +24,6 @@ use crate::error::{Error, Resource, Result};
 use crate::linalg::PACK_LEN;
 
 const F32: usize = 4;
-const IDX: usize = 4;
 const POINT: usize = 12;
 
 /// Rows of the decoder's fine-product tile.
@@ -210,6 +209,11 @@ const fn n(cap: &Capacity, s: usize) -> usize {
     prod(&[2, cap.level(s) as usize])
 }
 
+/// Bytes of an index into the stacked supports of level `s` (u16 where they fit).
+const fn idx(cap: &Capacity, s: usize) -> usize {
+    crate::pyramid::index_bytes(n(cap, s))
+}
+
 const fn max(a: usize, b: usize) -> usize {
     if a > b { a } else { b }
 }
@@ -285,16 +289,16 @@ const fn buffers(c: &ModelConfig, cap: &Capacity, head: usize, tables: bool) -> 
     let mut s = 0;
     while s < l {
         let last = block_step(s, blocks(s) - 1, 2);
-        let bytes = prod(&[t, n(cap, s), c.neighbor_limit(s), IDX]);
+        let bytes = prod(&[t, n(cap, s), c.neighbor_limit(s), idx(cap, s)]);
         p.push(Kind::Neighbors(s as u8), bytes, level_step(s), last);
         if s + 1 < l {
-            let bytes = prod(&[t, n(cap, s + 1), c.neighbor_limit(s), IDX]);
+            let bytes = prod(&[t, n(cap, s + 1), c.neighbor_limit(s), idx(cap, s)]);
             let (first, last) = (level_step(s + 1), block_step(s + 1, 0, 2));
             p.push(Kind::Subsampling(s as u8), bytes, first, last);
         }
         if s >= 1 && s + 1 < l {
             let (first, last) = (decoder_step(c, s, 0), decoder_step(c, s, 1));
-            let bytes = prod(&[t, n(cap, s), IDX]);
+            let bytes = prod(&[t, n(cap, s), idx(cap, s + 1)]);
             p.push(Kind::Upsampling(s as u8), bytes, first, last);
             let bytes = prod(&[n(cap, s + 1), decoder_out(c, s), F32]);
             p.push(Kind::Coarse(s as u8), bytes, first, last);

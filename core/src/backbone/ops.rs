@@ -87,7 +87,7 @@ pub fn group_norm(
 pub fn max_pool(feats: &[f32], c: usize, table: &Table<'_>, out: &mut [f32]) -> Result<()> {
     for (i, o) in out.chunks_exact_mut(c).enumerate().take(table.rows()) {
         o.fill(f32::NEG_INFINITY);
-        for &n in table.row(i) {
+        for n in table.row(i) {
             if n == table.pad {
                 for v in o.iter_mut() {
                     *v = v.max(0.0);
@@ -191,7 +191,7 @@ pub fn kpconv(
             let q = a.queries.get(i).ok_or(Error::Internal)?;
             let acc = &mut g[qi * kc..(qi + 1) * kc];
             let mut count = 0u32;
-            for &n in a.table.row(i) {
+            for n in a.table.row(i) {
                 if n == a.table.pad {
                     continue;
                 }

@@ -21,8 +21,8 @@ use crate::error::{CloudId, Error, Resource, Result, Shortage};
 use crate::input::{Point, validate_pair};
 use crate::pyramid::grid::voxelize;
 use crate::pyramid::plan::region as pyramid_region;
-use crate::pyramid::radius::{RadiusScratch, radius_table};
-use crate::pyramid::{Level, PyramidView, Table};
+use crate::pyramid::radius::{RadiusScratch, radius_table_in};
+use crate::pyramid::{Indices, Level, PyramidView, Table};
 
 /// Number of workspace regions the pyramid takes: the input, L − 1 point levels,
 /// L + (L − 1) + (L − 2) tables and 4 scratch regions.
@@ -66,9 +66,9 @@ pub struct PointRegions<'w> {
 
 /// The carved table and scratch regions, still writable.
 struct Regions<'w> {
-    neighbors: Vec<&'w mut [u32], MAX_STAGES>,
-    subsampling: Vec<&'w mut [u32], MAX_STAGES>,
-    upsampling: Vec<&'w mut [u32], MAX_STAGES>,
+    neighbors: Vec<&'w mut [u8], MAX_STAGES>,
+    subsampling: Vec<&'w mut [u8], MAX_STAGES>,
+    upsampling: Vec<&'w mut [u8], MAX_STAGES>,
     voxel_keys: &'w mut [u64],
     scratch: RadiusScratch<'w>,
 }
@@ -333,17 +333,17 @@ pub fn build_into<'w: 's, 's>(
     for (s, out) in neighbors.into_iter().enumerate() {
         let lv = level(s)?;
         let r = config.radius(s);
-        let t = radius_table(lv, lv, r, config.neighbor_limit(s), out, &mut radius)?;
+        let t = radius_table_in(lv, lv, r, config.neighbor_limit(s), out, &mut radius)?;
         view.neighbors.push(t).map_err(|_| STAGES)?;
     }
     for (s, out) in subsampling.into_iter().enumerate() {
         let (q, sup) = (level(s + 1)?, level(s)?);
         let r = config.radius(s);
-        let t = radius_table(q, sup, r, config.neighbor_limit(s), out, &mut radius)?;
+        let t = radius_table_in(q, sup, r, config.neighbor_limit(s), out, &mut radius)?;
         view.subsampling.push(t).map_err(|_| STAGES)?;
     }
     let unused = Table {
-        indices: &[],
+        indices: Indices::U32(&[]),
         width: 0,
         pad: level(1)?.points.len() as u32,
     };
@@ -352,7 +352,7 @@ pub fn build_into<'w: 's, 's>(
         let (q, sup) = (level(s)?, level(s + 1)?);
         let r = config.radius(s + 1);
         let limit = config.neighbor_limit(s + 1);
-        let t = radius_table(q, sup, r, limit, out, &mut radius)?;
+        let t = radius_table_in(q, sup, r, limit, out, &mut radius)?;
         view.upsampling.push(t).map_err(|_| STAGES)?;
     }
     Ok(Built { levels, view })

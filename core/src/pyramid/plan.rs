@@ -1,7 +1,7 @@
 //! The pyramid's regions (facts §1.4), in the order [`super::build`] takes them.
 
 use crate::arena::size::prod;
-use crate::arena::{Capacity, Index, Region};
+use crate::arena::{Capacity, Region};
 use crate::config::ModelConfig;
 
 const fn r(name: &'static str, level: usize, bytes: usize) -> Region {
@@ -14,7 +14,11 @@ const fn rows(cap: &Capacity, s: usize) -> usize {
 }
 
 const F32: usize = 4;
-const IDX: usize = core::mem::size_of::<Index>();
+
+/// Bytes of an index into the stacked supports of level `s` (u16 where they fit).
+const fn idx(cap: &Capacity, s: usize) -> usize {
+    crate::pyramid::index_bytes(rows(cap, s))
+}
 
 /// The `i`-th region of the pyramid alone (what [`crate::pyramid::build`] takes, in its
 /// order), or `None` past the last.
@@ -40,7 +44,7 @@ pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Re
         return Some(r(
             "pyramid.neighbors",
             s,
-            prod(&[rows(cap, s), config.neighbor_limit(s), IDX]),
+            prod(&[rows(cap, s), config.neighbor_limit(s), idx(cap, s)]),
         ));
     }
     i -= l;
@@ -49,7 +53,7 @@ pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Re
         return Some(r(
             "pyramid.subsampling",
             s,
-            prod(&[rows(cap, s + 1), config.neighbor_limit(s), IDX]),
+            prod(&[rows(cap, s + 1), config.neighbor_limit(s), idx(cap, s)]),
         ));
     }
     i -= l - 1;
@@ -58,7 +62,7 @@ pub const fn region(config: &ModelConfig, cap: &Capacity, i: usize) -> Option<Re
         return Some(r(
             "pyramid.upsampling",
             s,
-            prod(&[rows(cap, s), config.neighbor_limit(s + 1), IDX]),
+            prod(&[rows(cap, s), config.neighbor_limit(s + 1), idx(cap, s + 1)]),
         ));
     }
     i -= l - 2;

@@ -27,7 +27,7 @@
 use crate::error::{Error, Resource, Result};
 use crate::input::Point;
 use crate::pyramid::grid::{LOW, bounds, floor_i64};
-use crate::pyramid::{Level, Table};
+use crate::pyramid::{Level, Table, TableIndex, narrow};
 
 /// Working memory of [`radius_table`], for one cloud at a time.
 #[derive(Debug)]
@@ -288,13 +288,13 @@ impl<'c> Selection<'c> {
 
     /// Writes the kept entries, nearest first (by `(d², index)`), then `pad` to the end of
     /// `row`.
-    fn write(&mut self, row: &mut [u32], pad: u32) {
+    fn write<I: TableIndex>(&mut self, row: &mut [I], pad: u32) {
         self.reduce();
-        row.fill(pad);
+        row.fill(I::of(pad));
         let kept = self.buf.get_mut(..self.len).unwrap_or(&mut []);
         kept.sort_unstable();
         for (slot, &e) in row.iter_mut().zip(kept.iter()) {
-            *slot = (e & LOW) as u32;
+            *slot = I::of((e & LOW) as u32);
         }
     }
 }
@@ -309,12 +309,12 @@ struct Cloud<'a> {
 }
 
 /// Fills the rows (stride `limit`) of one cloud's queries; returns the largest count.
-fn search_cloud(
+fn search_cloud<I: TableIndex>(
     cloud: Cloud<'_>,
     radius: f32,
     limit: usize,
     pad: u32,
-    out: &mut [u32],
+    out: &mut [I],
     scratch: &mut RadiusScratch<'_>,
 ) -> Result<usize> {
     let (n_s, n_q) = (cloud.supports.len(), cloud.queries.len());
@@ -402,7 +402,7 @@ fn search_cloud(
 }
 
 /// Moves rows of stride `from` to stride `to ≤ from`, in place, at the front of `out`.
-fn compact(out: &mut [u32], rows: usize, from: usize, to: usize) {
+fn compact<I: TableIndex>(out: &mut [I], rows: usize, from: usize, to: usize) {
     if to >= from {
         return;
     }
@@ -415,7 +415,9 @@ fn compact(out: &mut [u32], rows: usize, from: usize, to: usize) {
 }
 
 /// Builds one radius-neighbour table (facts §1.6): for every stacked query of `queries`, the
-/// stacked supports of the same cloud within `radius`, nearest first, at most `limit`.
+/// stacked supports of the same cloud within `radius`, nearest first, at most `limit`, as
+/// indices of type `I` (u16 or u32; more supports than `I` holds, the padding value included,
+/// is [`Error::CapacityExceeded`]).
 ///
 /// `out` needs `queries.points.len() · limit` entries; the returned table uses the front of it
 /// (`rows · width`, width = `min(max count, limit)`, facts §8 item 15). `scratch` needs, per
@@ -423,12 +425,12 @@ fn compact(out: &mut [u32], rows: usize, from: usize, to: usize) {
 /// candidates; a shorter buffer is [`Error::CapacityExceeded`]. `limit = 0` or a radius that
 /// is not positive is [`Error::InvalidConfig`]. A level's `n_ref` above its point count is read
 /// as "all reference".
-pub fn radius_table<'o>(
+pub fn radius_table<'o, I: TableIndex>(
     queries: Level<'_>,
     supports: Level<'_>,
     radius: f32,
     limit: usize,
-    out: &'o mut [u32],
+    out: &'o mut [I],
     scratch: &mut RadiusScratch<'_>,
 ) -> Result<Table<'o>> {
     if limit == 0 {
@@ -443,12 +445,15 @@ pub fn radius_table<'o>(
     }
     let rows = queries.points.len();
     let m = supports.points.len();
-    let pad = u32::try_from(m).map_err(|_| Error::CapacityExceeded {
-        what: Resource::InputPoints,
-        needed: m as u64,
-        capacity: u32::MAX as u64,
-    })?;
-    let bytes = |n: usize| (n as u64).saturating_mul(4);
+    let pad = u32::try_from(m)
+        .ok()
+        .filter(|&p| p <= I::MAX)
+        .ok_or(Error::CapacityExceeded {
+            what: Resource::InputPoints,
+            needed: m as u64,
+            capacity: I::MAX as u64,
+        })?;
+    let bytes = |n: usize| (n as u64).saturating_mul(core::mem::size_of::<I>() as u64);
     let needed = rows.saturating_mul(limit);
     if out.len() < needed {
         return Err(Error::CapacityExceeded {
@@ -487,12 +492,36 @@ pub fn radius_table<'o>(
     }
     let width = max_count.min(limit);
     compact(out, rows, limit, width);
-    let out: &'o [u32] = out;
+    let out: &'o [I] = out;
     Ok(Table {
-        indices: out.get(..rows * width).unwrap_or(&[]),
+        indices: I::indices(out.get(..rows * width).unwrap_or(&[])),
         width,
         pad,
     })
+}
+
+/// [`radius_table`] into the bytes of a table buffer, with u16 indices where the supports fit
+/// ([`narrow`]) and u32 otherwise; [`Table::in_bytes`] reads it back. A buffer not aligned for
+/// the index type is [`Error::MemoryMisaligned`].
+pub fn radius_table_in<'o>(
+    queries: Level<'_>,
+    supports: Level<'_>,
+    radius: f32,
+    limit: usize,
+    out: &'o mut [u8],
+    scratch: &mut RadiusScratch<'_>,
+) -> Result<Table<'o>> {
+    fn cast<I: TableIndex>(out: &mut [u8]) -> Result<&mut [I]> {
+        let whole = out.len() / core::mem::size_of::<I>() * core::mem::size_of::<I>();
+        bytemuck::try_cast_slice_mut(&mut out[..whole]).map_err(|_| Error::MemoryMisaligned {
+            required: core::mem::align_of::<I>() as u32,
+        })
+    }
+    if narrow(supports.points.len()) {
+        radius_table::<u16>(queries, supports, radius, limit, cast(out)?, scratch)
+    } else {
+        radius_table::<u32>(queries, supports, radius, limit, cast(out)?, scratch)
+    }
 }
 
 /// The reference and source points of a level.
@@ -546,16 +575,16 @@ mod tests {
         assert_eq!(t.width, 3);
         assert_eq!(t.pad, 6);
         assert_eq!(t.rows(), 6);
-        assert_eq!(t.row(0), &[0, 1, 6]);
+        assert_eq!(t.row(0), [0, 1, 6]);
         // Ties at distance 1 are ordered by index.
-        assert_eq!(t.row(1), &[1, 0, 2]);
-        assert_eq!(t.row(2), &[2, 1, 3]);
-        assert_eq!(t.row(3), &[3, 2, 6]);
-        assert_eq!(t.row(4), &[4, 5, 6]);
-        assert_eq!(t.row(5), &[5, 4, 6]);
+        assert_eq!(t.row(1), [1, 0, 2]);
+        assert_eq!(t.row(2), [2, 1, 3]);
+        assert_eq!(t.row(3), [3, 2, 6]);
+        assert_eq!(t.row(4), [4, 5, 6]);
+        assert_eq!(t.row(5), [5, 4, 6]);
         for (i, q) in pts.iter().enumerate() {
             let sup = if i < 4 { &pts[..4] } else { &pts[4..] };
-            let n = t.row(i).iter().filter(|&&j| j != 6).count();
+            let n = t.row(i).iter().filter(|&j| j != 6).count();
             assert_eq!(n, brute(q, sup, 1.5));
         }
     }
@@ -581,9 +610,94 @@ mod tests {
         };
         let t = radius_table(level, level, 100.0, 3, &mut out, &mut scratch).unwrap();
         assert_eq!(t.width, 3);
-        assert_eq!(t.row(0), &[0, 1, 2]);
-        assert_eq!(t.row(39), &[39, 38, 37]);
-        assert_eq!(t.row(20)[0], 20);
+        assert_eq!(t.row(0), [0, 1, 2]);
+        assert_eq!(t.row(39), [39, 38, 37]);
+        assert_eq!(t.row(20).first(), Some(20));
+    }
+
+    /// u16 and u32 storage hold the same table; [`radius_table_in`] picks u16 where the
+    /// supports fit and [`Table::in_bytes`] reads it back.
+    #[test]
+    fn narrow_and_wide_tables_agree() {
+        let mut pts = [[0.0f32; 3]; 30];
+        for (i, p) in pts.iter_mut().enumerate() {
+            *p = [
+                (i % 5) as f32 * 0.7,
+                (i / 5) as f32 * 0.45,
+                (i % 3) as f32 * 0.2,
+            ];
+        }
+        let level = Level {
+            points: &pts,
+            n_ref: 17,
+        };
+        let (mut a, mut b, mut c, mut d) = ([0u64; 30], [[0.0f32; 3]; 30], [0u64; 30], [0u64; 16]);
+        let mut scratch = RadiusScratch {
+            supports: &mut a,
+            points: &mut b,
+            queries: &mut c,
+            candidates: &mut d,
+        };
+        let mut wide = [0u32; 30 * 8];
+        let mut narrow16 = [0u16; 30 * 8];
+        let w = radius_table(level, level, 1.0, 8, &mut wide, &mut scratch).unwrap();
+        let n = radius_table(level, level, 1.0, 8, &mut narrow16, &mut scratch).unwrap();
+        assert!(matches!(w.indices, crate::pyramid::Indices::U32(_)));
+        assert!(matches!(n.indices, crate::pyramid::Indices::U16(_)));
+        assert_eq!((w.width, w.pad, w.rows()), (n.width, n.pad, n.rows()));
+        assert!(w.width > 1 && w.indices.iter().eq(n.indices.iter()));
+        let (width, rows) = (w.width, w.rows());
+        let mut bytes = [0u64; 30 * 8 * 4 / 8];
+        let raw: &mut [u8] = bytemuck::cast_slice_mut(&mut bytes);
+        let t = radius_table_in(level, level, 1.0, 8, raw, &mut scratch).unwrap();
+        assert!(matches!(t.indices, crate::pyramid::Indices::U16(_)));
+        let back = Table::in_bytes(raw, rows, width, 30).unwrap();
+        assert!(back.indices.iter().eq(wide[..rows * width].iter().copied()));
+    }
+
+    /// More supports than u16 indices reach (the padding value included) is a typed error.
+    #[test]
+    fn too_many_supports_for_u16_is_refused() {
+        extern crate std;
+        let pts = std::vec![[0.0f32; 3]; 65_536];
+        let level = Level {
+            points: &pts,
+            n_ref: 65_536,
+        };
+        let one = Level {
+            points: &pts[..1],
+            n_ref: 1,
+        };
+        let (mut a, mut b, mut c, mut d) = (
+            std::vec![0u64; 65_536],
+            std::vec![[0.0f32; 3]; 65_536],
+            std::vec![0u64; 65_536],
+            [0u64; 4],
+        );
+        let mut scratch = RadiusScratch {
+            supports: &mut a,
+            points: &mut b,
+            queries: &mut c,
+            candidates: &mut d,
+        };
+        let mut out = [0u16; 2];
+        assert_eq!(
+            radius_table(one, level, 1.0, 2, &mut out, &mut scratch).err(),
+            Some(Error::CapacityExceeded {
+                what: Resource::InputPoints,
+                needed: 65_536,
+                capacity: 65_535,
+            })
+        );
+        let mut wide = [0u32; 2];
+        let t = radius_table(one, level, 1.0, 2, &mut wide, &mut scratch).unwrap();
+        assert_eq!(t.pad, 65_536);
+        // A buffer of bytes gets u32 indices there.
+        let mut bytes = [0u32; 2];
+        let raw: &mut [u8] = bytemuck::cast_slice_mut(&mut bytes);
+        let t = radius_table_in(one, level, 1.0, 2, raw, &mut scratch).unwrap();
+        assert!(matches!(t.indices, crate::pyramid::Indices::U32(_)));
+        assert_eq!(t.row(0), [0, 1]);
     }
 
     #[test]

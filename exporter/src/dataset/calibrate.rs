@@ -117,7 +117,7 @@ pub fn neighbour_counts(
         .iter()
         .map(|t| {
             (0..t.rows())
-                .map(|i| t.row(i).iter().filter(|&&j| j < t.pad).count())
+                .map(|i| t.row(i).iter().filter(|&j| j < t.pad).count())
                 .collect()
         })
         .collect())

@@ -17,7 +17,7 @@ use speal_core::ModelConfig;
 use speal_core::input::Point;
 use speal_core::pyramid::grid::{VoxelFrame, voxelize};
 use speal_core::pyramid::radius::{RadiusScratch, radius_table};
-use speal_core::pyramid::{self, Level, PyramidView, Table};
+use speal_core::pyramid::{self, Indices, Level, PyramidView, Table};
 use speal_core::workspace::{Capacity, Carver};
 use speal_host_tests::golden::{Golden, GoldenPyramid};
 use speal_host_tests::golden_config;
@@ -151,7 +151,7 @@ struct TableDiff {
 
 fn golden_table(t: &(Vec<u32>, usize, u32)) -> Table<'_> {
     Table {
-        indices: &t.0,
+        indices: Indices::U32(&t.0),
         width: t.1,
         pad: t.2,
     }
@@ -178,7 +178,9 @@ fn compare_exact(
         ..TableDiff::default()
     };
     for (i, q) in queries.iter().enumerate().take(want.rows()) {
-        let (a, b) = (mine.row(i), want.row(i));
+        let (a, b): (Vec<u32>, Vec<u32>) =
+            (mine.row(i).iter().collect(), want.row(i).iter().collect());
+        let (a, b) = (&a[..], &b[..]);
         let dist = |row: &[u32]| -> Vec<u32> {
             row.iter()
                 .filter(|&&j| j != want.pad)
@@ -369,10 +371,10 @@ fn compare_mapped(
         let sa: BTreeSet<u32> = mine
             .row(i)
             .iter()
-            .filter(|&&j| j != mine.pad)
-            .map(|&j| s_map[j as usize] as u32)
+            .filter(|&j| j != mine.pad)
+            .map(|j| s_map[j as usize] as u32)
             .collect();
-        let sb = row_set(want.row(gi), want.pad);
+        let sb = row_set(&want.row(gi).iter().collect::<Vec<_>>(), want.pad);
         if sa == sb {
             continue;
         }

@@ -116,7 +116,7 @@ fn table_of(q: Level, s: Level, r: f32, limit: usize) -> (Vec<u32>, usize, u32) 
     };
     let mut out = vec![0u32; q.points.len() * limit];
     let t = radius_table(q, s, r, limit, &mut out, &mut scratch).unwrap();
-    (t.indices.to_vec(), t.width, t.pad)
+    (t.indices.iter().collect::<Vec<u32>>(), t.width, t.pad)
 }
 
 /// A small 3DMatch-layout configuration at a coarse scale: voxel 0.5, radius 1.25, patch
@@ -165,7 +165,9 @@ struct Owned {
 
 impl Owned {
     fn from(v: &PyramidView) -> Owned {
-        let t = |t: &speal_core::pyramid::Table| (t.indices.to_vec(), t.width, t.pad);
+        let t = |t: &speal_core::pyramid::Table| {
+            (t.indices.iter().collect::<Vec<u32>>(), t.width, t.pad)
+        };
         Owned {
             levels: v
                 .levels

@@ -14,17 +14,17 @@ const KITTI_BYTES: usize = workspace_bytes(&ModelConfig::geotransformer_kitti(),
 #[test]
 fn preset_workspace_bytes_are_pinned() {
     // (preset, levels halving, levels shrinking by 5/2)
-    // KITTI at 5/2: pyramid points 791 808 + the plan 60 260 352, which peaks at level 4's
+    // KITTI at 5/2: pyramid points 791 808 + the plan 60 153 856, which peaks at level 4's
     // second block (the skip features of levels 1–3, level 4's output and unary2 product).
     let pinned: &[(Preset, usize, usize)] = &[
-        (Preset::GeoTransformerKitti, 110_166_080, 61_052_160),
+        (Preset::GeoTransformerKitti, 109_906_112, 60_945_664),
         (Preset::GeoTransformer3DMatch, 90_955_456, 55_874_816),
-        // The SEM and 64 skeleton tokens: the head fits beside the kept features only 0.23 MB
+        // The SEM and 64 skeleton tokens: the head fits beside the kept features: no byte
         // above the KITTI plan.
-        (Preset::SpealKitti, 110_166_080, 61_279_488),
-        (Preset::GeoTransformerKittiSmall, 29_304_896, 19_526_656),
-        (Preset::GeoTransformer3DMatchSmall, 24_357_760, 16_757_248),
-        (Preset::SpealKittiSmall, 29_304_896, 19_526_656),
+        (Preset::SpealKitti, 109_906_112, 60_945_664),
+        (Preset::GeoTransformerKittiSmall, 29_044_928, 16_699_648),
+        (Preset::GeoTransformer3DMatchSmall, 23_977_792, 15_503_808),
+        (Preset::SpealKittiSmall, 29_044_928, 16_699_648),
     ];
     for &(p, halving, lidar) in pinned {
         let got = (
@@ -37,7 +37,7 @@ fn preset_workspace_bytes_are_pinned() {
         (1..5).map(|s| LIDAR.level(s)).collect::<Vec<_>>(),
         [8_000, 3_200, 1_280, 512]
     );
-    assert_eq!(KITTI_BYTES, 61_052_160);
+    assert_eq!(KITTI_BYTES, 60_945_664);
     for p in [Preset::GeoTransformerKitti, Preset::SpealKitti] {
         assert!(
             workspace_bytes(&p.config(), &LIDAR) <= 64 << 20,
@@ -124,8 +124,9 @@ fn transformer_workspace_is_linear_in_tokens() {
     }
 }
 
-/// The pyramid's regions by hand, KITTI at 20 000 points per cloud (40 000 stacked rows),
-/// limits [55, 52, 47, 43, 52]; every size is already a multiple of 64 except the last.
+/// The pyramid's regions by hand, KITTI at 20 000 points per cloud (40 000 stacked rows, so
+/// u16 indices), limits [55, 52, 47, 43, 52]; every size is already a multiple of 64 except
+/// the last.
 #[test]
 fn pyramid_regions_are_pinned() {
     const CAP: Capacity = Capacity::for_points(20_000);
@@ -133,9 +134,9 @@ fn pyramid_regions_are_pinned() {
     let rows = 40_000;
     let mut want = vec![("input.points", rows * 12)];
     want.extend([1, 2, 3, 4].map(|_| ("pyramid.points", rows * 12)));
-    want.extend([55, 52, 47, 43, 52].map(|l| ("pyramid.neighbors", rows * l * 4)));
-    want.extend([55, 52, 47, 43].map(|l| ("pyramid.subsampling", rows * l * 4)));
-    want.extend([47, 43, 52].map(|l| ("pyramid.upsampling", rows * l * 4)));
+    want.extend([55, 52, 47, 43, 52].map(|l| ("pyramid.neighbors", rows * l * 2)));
+    want.extend([55, 52, 47, 43].map(|l| ("pyramid.subsampling", rows * l * 2)));
+    want.extend([47, 43, 52].map(|l| ("pyramid.upsampling", rows * l * 2)));
     want.extend([
         ("pyramid.scratch.keys", 20_000 * 8),
         ("pyramid.scratch.queries", 20_000 * 8),
@@ -166,9 +167,9 @@ fn pyramid_regions_are_pinned() {
         .filter(|r| r.0 == "pyramid.upsampling")
         .map(|r| (r.1, r.2))
         .collect();
-    assert_eq!(up, [(rows * 4, Phase::Backbone); 3]);
-    // Scratch: 160 000 + 160 000 + 240 000 + 896 = 560 896 bytes; 97 040 896 in all.
-    assert_eq!(sum, 97_040_896);
+    assert_eq!(up, [(rows * 2, Phase::Backbone); 3]);
+    // Scratch: 160 000 + 160 000 + 240 000 + 896 = 560 896 bytes; 50 000 896 in all.
+    assert_eq!(sum, 50_000_896);
 }
 
 /// Regions live at the same step never share a byte; every region is aligned and inside the

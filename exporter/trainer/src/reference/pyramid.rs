@@ -107,10 +107,10 @@ fn table(
     if t.pad as usize != supports {
         return err(format!("padding {} for {supports} supports", t.pad));
     }
-    if let Some(&bad) = t.indices.iter().find(|&&i| i as usize > supports) {
+    if let Some(bad) = t.indices.iter().find(|&i| i as usize > supports) {
         return err(format!("index {bad} beyond {supports} supports"));
     }
-    let values: Vec<i64> = t.indices.iter().map(|&i| i64::from(i)).collect();
+    let values: Vec<i64> = t.indices.iter().map(i64::from).collect();
     Ok(Tensor::from_data(
         TensorData::new(values, [rows, t.width]),
         device,

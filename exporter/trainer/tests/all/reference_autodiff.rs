@@ -133,7 +133,7 @@ impl Pyramid {
     fn view(&self) -> PyramidView<'_> {
         fn t(x: &Owned) -> Table<'_> {
             Table {
-                indices: &x.0,
+                indices: speal_core::pyramid::Indices::U32(&x.0),
                 width: x.1,
                 pad: x.2,
             }
