@@ -6,8 +6,8 @@
 //! layers) — and prints the fastest of 3 calls:
 //!
 //! * `std`: the engine's `std` feature, GEMM kernels chosen at run time (the Rust API's build);
-//! * `no_std`: the bare-metal build, for the baseline x86-64 target (SSE2): the portable
-//!   kernel, since no vector kernel is enabled at compile time;
+//! * `no_std`: the bare-metal build, for the baseline x86-64 target: its SSE2 kernel (6 × 8,
+//!   no FMA), the only vector kernel that target enables at compile time;
 //! * `no_std +avx2,+fma` (and `+avx512f` where the CPU has it): the bare-metal build for a
 //!   target that enables them (`-C target-feature`), the same kernels chosen at compile time.
 //!

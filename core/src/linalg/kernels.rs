@@ -14,6 +14,7 @@
 //! |---|---|---|---|
 //! | [`Kernel::Avx512`] | 8 × 32 | AVX-512F (`zmm`) | x86-64: at run time with `std`, by `target_feature` without |
 //! | [`Kernel::Avx2`] | 6 × 16 | AVX2 + FMA (`ymm`) | x86-64: at run time with `std`, by `target_feature` without |
+//! | [`Kernel::Sse2`] | 6 × 8 | SSE2 (`xmm`), never fused | x86-64 without AVX2 + FMA (the baseline target) |
 //! | [`Kernel::Neon`] | 8 × 8 | NEON (`q`) | aarch64 (tested in CI under QEMU user mode) |
 //! | [`Kernel::Scalar`] | 4 × 4 | f32 scalar (16 accumulators) | everywhere else (Cortex-M4F/M7, i686, Miri) |
 //!
@@ -32,6 +33,9 @@ pub enum Kernel {
     /// Portable register-tiled kernel, 4 × 4 (16 accumulators: fits the 32 `s` registers of a
     /// Cortex-M4F/M7 FPU with its `A` and `B` values). Never fused.
     Scalar,
+    /// SSE2, 6 × 8 (12 `xmm` accumulators): the x86-64 baseline, so the kernel of a build
+    /// for a target without AVX2. Never fused (SSE2 has no FMA).
+    Sse2,
     /// AVX2 + FMA, 6 × 16 (12 `ymm` accumulators).
     Avx2,
     /// AVX-512F, 8 × 32 (16 `zmm` accumulators).
@@ -42,13 +46,19 @@ pub enum Kernel {
 
 impl Kernel {
     /// Every kernel, in the order of preference of [`Kernel::detect`] (best last).
-    pub const ALL: [Kernel; 4] = [Kernel::Scalar, Kernel::Neon, Kernel::Avx2, Kernel::Avx512];
+    pub const ALL: [Kernel; 5] = [
+        Kernel::Scalar,
+        Kernel::Neon,
+        Kernel::Sse2,
+        Kernel::Avx2,
+        Kernel::Avx512,
+    ];
 
     /// Tile rows.
     pub const fn mr(self) -> usize {
         match self {
             Kernel::Scalar => 4,
-            Kernel::Avx2 => 6,
+            Kernel::Sse2 | Kernel::Avx2 => 6,
             Kernel::Avx512 | Kernel::Neon => 8,
         }
     }
@@ -59,7 +69,7 @@ impl Kernel {
             Kernel::Scalar => 4,
             Kernel::Avx2 => 16,
             Kernel::Avx512 => 32,
-            Kernel::Neon => 8,
+            Kernel::Sse2 | Kernel::Neon => 8,
         }
     }
 
@@ -69,6 +79,7 @@ impl Kernel {
     pub fn available(self) -> bool {
         match self {
             Kernel::Scalar => true,
+            Kernel::Sse2 => cfg!(all(not(miri), target_arch = "x86_64")),
             Kernel::Avx2 => avx2_available(),
             Kernel::Avx512 => avx512_available(),
             Kernel::Neon => cfg!(all(
@@ -115,6 +126,7 @@ impl Kernel {
         }
         match self {
             Kernel::Scalar => scalar::<4, 4>(kc, a, b, c, ldc),
+            Kernel::Sse2 => sse2_run(kc, a, b, c, ldc),
             Kernel::Avx2 => avx2_run(fused, kc, a, b, c, ldc),
             Kernel::Avx512 => avx512_run(fused, kc, a, b, c, ldc),
             Kernel::Neon => neon_run(fused, kc, a, b, c, ldc),
@@ -255,6 +267,16 @@ fn avx512_available() -> bool {
 }
 
 #[cfg(all(not(miri), target_arch = "x86_64"))]
+fn sse2_run(kc: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: usize) {
+    // SAFETY: `Kernel::run` checked that `a` holds kc·6 values, `b` kc·8, and that `c` holds
+    // 5·ldc + 8 with ldc ≥ 8 (every row of the tile); x86-64 always has SSE2.
+    unsafe { x86::sse2_6x8(kc, a.as_ptr(), b.as_ptr(), c.as_mut_ptr(), ldc) }
+}
+
+#[cfg(any(miri, not(target_arch = "x86_64")))]
+fn sse2_run(_: usize, _: &[f32], _: &[f32], _: &mut [f32], _: usize) {}
+
+#[cfg(all(not(miri), target_arch = "x86_64"))]
 fn avx2_run(fused: bool, kc: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: usize) {
     // SAFETY: `Kernel::run` checked that `a` holds kc·6 values, `b` kc·16, that `c` holds
     // 5·ldc + 16 with ldc ≥ 16 (every row of the tile), and that the CPU has AVX2 and FMA.
@@ -343,6 +365,45 @@ fn neon_run(_: bool, _: usize, _: &[f32], _: &[f32], _: &mut [f32], _: usize) {}
 #[cfg(all(not(miri), target_arch = "x86_64"))]
 mod x86 {
     use core::arch::x86_64::*;
+
+    /// 6 × 8 tile, two `xmm` accumulators per row, one product rounded and added per step.
+    ///
+    /// # Safety
+    /// `a` must be valid for `kc·6` reads, `b` for `kc·8`, `c` for reads and writes of
+    /// `c[i·ldc + j]`, `i < 6`, `j < 8`.
+    #[target_feature(enable = "sse2")]
+    pub(super) unsafe fn sse2_6x8(
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+    ) {
+        // SAFETY: every offset below stays inside the extents the caller guarantees: rows
+        // i < 6 of `c` at i·ldc + {0, 4} (4 lanes each), step p < kc of `b` at 8·p + {0, 4}
+        // and of `a` at 6·p + i.
+        unsafe {
+            let mut acc = [[_mm_setzero_ps(); 2]; 6];
+            for (i, row) in acc.iter_mut().enumerate() {
+                row[0] = _mm_loadu_ps(c.add(i * ldc));
+                row[1] = _mm_loadu_ps(c.add(i * ldc + 4));
+            }
+            for p in 0..kc {
+                let b0 = _mm_loadu_ps(b.add(8 * p));
+                let b1 = _mm_loadu_ps(b.add(8 * p + 4));
+                let ap = a.add(6 * p);
+                for (i, row) in acc.iter_mut().enumerate() {
+                    let ai = _mm_set1_ps(*ap.add(i));
+                    row[0] = _mm_add_ps(row[0], _mm_mul_ps(ai, b0));
+                    row[1] = _mm_add_ps(row[1], _mm_mul_ps(ai, b1));
+                }
+            }
+            for (i, row) in acc.iter().enumerate() {
+                _mm_storeu_ps(c.add(i * ldc), row[0]);
+                _mm_storeu_ps(c.add(i * ldc + 4), row[1]);
+            }
+        }
+    }
 
     /// 6 × 16 tile, two `ymm` accumulators per row.
     ///
