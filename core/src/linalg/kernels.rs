@@ -270,7 +270,7 @@ fn avx512_available() -> bool {
 fn sse2_run(kc: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: usize) {
     // SAFETY: `Kernel::run` checked that `a` holds kc·6 values, `b` kc·8, and that `c` holds
     // 5·ldc + 8 with ldc ≥ 8 (every row of the tile); x86-64 always has SSE2.
-    unsafe { x86::sse2_6x8(kc, a.as_ptr(), b.as_ptr(), c.as_mut_ptr(), ldc) }
+    unsafe { x86::sse2_6x8::<false>(kc, a.as_ptr(), b.as_ptr(), c.as_mut_ptr(), ldc) }
 }
 
 #[cfg(any(miri, not(target_arch = "x86_64")))]
@@ -362,92 +362,91 @@ fn neon_run(fused: bool, kc: usize, a: &[f32], b: &[f32], c: &mut [f32], ldc: us
 #[cfg(not(all(not(miri), target_arch = "aarch64", target_feature = "neon")))]
 fn neon_run(_: bool, _: usize, _: &[f32], _: &[f32], _: &mut [f32], _: usize) {}
 
+/// One register-tiled kernel per instruction set: an `MR × 2·LANES` tile of two vector
+/// accumulators per row, loaded from `c`, one `B` step (two vectors) and `MR` broadcasts of `A`
+/// per step, each product rounded then added (`FUSED = false`, the bit-exact mode) or fused
+/// (`FUSED = true`), stored back to `c`.
+///
+/// The generated function's safety contract: `a` valid for `kc·MR` reads, `b` for
+/// `kc·2·LANES`, `c` for reads and writes of `c[i·ldc + j]`, `i < MR`, `j < 2·LANES`; the CPU
+/// must have the named target features.
+macro_rules! tile_kernel {
+    (
+        $(#[$doc:meta])* $name:ident, $feature:literal, $mr:literal, $lanes:literal,
+        $zero:expr, $load:ident, $store:ident, $set1:ident, $add:ident, $mul:ident, $fma:ident
+    ) => {
+        $(#[$doc])*
+        ///
+        /// # Safety
+        /// That of every kernel of the `tile_kernel!` macro (its documentation).
+        #[target_feature(enable = $feature)]
+        pub(super) unsafe fn $name<const FUSED: bool>(
+            kc: usize,
+            a: *const f32,
+            b: *const f32,
+            c: *mut f32,
+            ldc: usize,
+        ) {
+            // SAFETY: every offset below stays inside the extents the caller guarantees: rows
+            // i < MR of `c` at i·ldc + {0, LANES}, step p < kc of `b` at 2·LANES·p + {0, LANES}
+            // and of `a` at MR·p + i.
+            unsafe {
+                let mut acc = [[$zero; 2]; $mr];
+                for (i, row) in acc.iter_mut().enumerate() {
+                    row[0] = $load(c.add(i * ldc));
+                    row[1] = $load(c.add(i * ldc + $lanes));
+                }
+                for p in 0..kc {
+                    let b0 = $load(b.add(2 * $lanes * p));
+                    let b1 = $load(b.add(2 * $lanes * p + $lanes));
+                    let ap = a.add($mr * p);
+                    for (i, row) in acc.iter_mut().enumerate() {
+                        let ai = $set1(*ap.add(i));
+                        if FUSED {
+                            row[0] = $fma(ai, b0, row[0]);
+                            row[1] = $fma(ai, b1, row[1]);
+                        } else {
+                            row[0] = $add(row[0], $mul(ai, b0));
+                            row[1] = $add(row[1], $mul(ai, b1));
+                        }
+                    }
+                }
+                for (i, row) in acc.iter().enumerate() {
+                    $store(c.add(i * ldc), row[0]);
+                    $store(c.add(i * ldc + $lanes), row[1]);
+                }
+            }
+        }
+    };
+}
+
 #[cfg(all(not(miri), target_arch = "x86_64"))]
 mod x86 {
     use core::arch::x86_64::*;
 
-    /// 6 × 8 tile, two `xmm` accumulators per row, one product rounded and added per step.
-    ///
-    /// # Safety
-    /// `a` must be valid for `kc·6` reads, `b` for `kc·8`, `c` for reads and writes of
-    /// `c[i·ldc + j]`, `i < 6`, `j < 8`.
-    #[target_feature(enable = "sse2")]
-    pub(super) unsafe fn sse2_6x8(
-        kc: usize,
-        a: *const f32,
-        b: *const f32,
-        c: *mut f32,
-        ldc: usize,
-    ) {
-        // SAFETY: every offset below stays inside the extents the caller guarantees: rows
-        // i < 6 of `c` at i·ldc + {0, 4} (4 lanes each), step p < kc of `b` at 8·p + {0, 4}
-        // and of `a` at 6·p + i.
-        unsafe {
-            let mut acc = [[_mm_setzero_ps(); 2]; 6];
-            for (i, row) in acc.iter_mut().enumerate() {
-                row[0] = _mm_loadu_ps(c.add(i * ldc));
-                row[1] = _mm_loadu_ps(c.add(i * ldc + 4));
-            }
-            for p in 0..kc {
-                let b0 = _mm_loadu_ps(b.add(8 * p));
-                let b1 = _mm_loadu_ps(b.add(8 * p + 4));
-                let ap = a.add(6 * p);
-                for (i, row) in acc.iter_mut().enumerate() {
-                    let ai = _mm_set1_ps(*ap.add(i));
-                    row[0] = _mm_add_ps(row[0], _mm_mul_ps(ai, b0));
-                    row[1] = _mm_add_ps(row[1], _mm_mul_ps(ai, b1));
-                }
-            }
-            for (i, row) in acc.iter().enumerate() {
-                _mm_storeu_ps(c.add(i * ldc), row[0]);
-                _mm_storeu_ps(c.add(i * ldc + 4), row[1]);
-            }
-        }
+    /// `c + a·b`, rounded twice: SSE2 has no FMA, so its kernel's `FUSED` variant is the
+    /// unfused one.
+    #[inline(always)]
+    unsafe fn sse2_fma(a: __m128, b: __m128, c: __m128) -> __m128 {
+        // SAFETY: SSE2 is part of x86-64.
+        unsafe { _mm_add_ps(c, _mm_mul_ps(a, b)) }
     }
 
-    /// 6 × 16 tile, two `ymm` accumulators per row.
-    ///
-    /// # Safety
-    /// `a` must be valid for `kc·6` reads, `b` for `kc·16`, `c` for reads and writes of
-    /// `c[i·ldc + j]`, `i < 6`, `j < 16`; the CPU must support AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn avx2_6x16<const FUSED: bool>(
-        kc: usize,
-        a: *const f32,
-        b: *const f32,
-        c: *mut f32,
-        ldc: usize,
-    ) {
-        // SAFETY: every offset below stays inside the extents the caller guarantees: rows
-        // i < 6 of `c` at i·ldc + {0, 8} (8 lanes each), step p < kc of `b` at 16·p + {0, 8}
-        // and of `a` at 6·p + i.
-        unsafe {
-            let mut acc = [[_mm256_setzero_ps(); 2]; 6];
-            for (i, row) in acc.iter_mut().enumerate() {
-                row[0] = _mm256_loadu_ps(c.add(i * ldc));
-                row[1] = _mm256_loadu_ps(c.add(i * ldc + 8));
-            }
-            for p in 0..kc {
-                let b0 = _mm256_loadu_ps(b.add(16 * p));
-                let b1 = _mm256_loadu_ps(b.add(16 * p + 8));
-                let ap = a.add(6 * p);
-                for (i, row) in acc.iter_mut().enumerate() {
-                    let ai = _mm256_set1_ps(*ap.add(i));
-                    if FUSED {
-                        row[0] = _mm256_fmadd_ps(ai, b0, row[0]);
-                        row[1] = _mm256_fmadd_ps(ai, b1, row[1]);
-                    } else {
-                        row[0] = _mm256_add_ps(row[0], _mm256_mul_ps(ai, b0));
-                        row[1] = _mm256_add_ps(row[1], _mm256_mul_ps(ai, b1));
-                    }
-                }
-            }
-            for (i, row) in acc.iter().enumerate() {
-                _mm256_storeu_ps(c.add(i * ldc), row[0]);
-                _mm256_storeu_ps(c.add(i * ldc + 8), row[1]);
-            }
-        }
-    }
+    tile_kernel!(
+        /// 6 × 8 tile, two `xmm` accumulators per row (SSE2).
+        sse2_6x8, "sse2", 6, 4, _mm_setzero_ps(), _mm_loadu_ps, _mm_storeu_ps, _mm_set1_ps,
+        _mm_add_ps, _mm_mul_ps, sse2_fma
+    );
+    tile_kernel!(
+        /// 6 × 16 tile, two `ymm` accumulators per row (AVX2 + FMA).
+        avx2_6x16, "avx2,fma", 6, 8, _mm256_setzero_ps(), _mm256_loadu_ps, _mm256_storeu_ps,
+        _mm256_set1_ps, _mm256_add_ps, _mm256_mul_ps, _mm256_fmadd_ps
+    );
+    tile_kernel!(
+        /// 8 × 32 tile, two `zmm` accumulators per row (AVX-512F).
+        avx512_8x32, "avx512f", 8, 16, _mm512_setzero_ps(), _mm512_loadu_ps, _mm512_storeu_ps,
+        _mm512_set1_ps, _mm512_add_ps, _mm512_mul_ps, _mm512_fmadd_ps
+    );
 
     /// 6 × 16 fast-mode tile: twelve `ymm` accumulators started at zero, per step two `B`
     /// loads and six broadcasts of `A` (element (i, p) at `a[i·rsa + p·csa]`), then
@@ -512,97 +511,22 @@ mod x86 {
             }
         }
     }
-
-    /// 8 × 32 tile, two `zmm` accumulators per row.
-    ///
-    /// # Safety
-    /// `a` must be valid for `kc·8` reads, `b` for `kc·32`, `c` for reads and writes of
-    /// `c[i·ldc + j]`, `i < 8`, `j < 32`; the CPU must support AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn avx512_8x32<const FUSED: bool>(
-        kc: usize,
-        a: *const f32,
-        b: *const f32,
-        c: *mut f32,
-        ldc: usize,
-    ) {
-        // SAFETY: every offset below stays inside the extents the caller guarantees: rows
-        // i < 8 of `c` at i·ldc + {0, 16} (16 lanes each), step p < kc of `b` at
-        // 32·p + {0, 16} and of `a` at 8·p + i.
-        unsafe {
-            let mut acc = [[_mm512_setzero_ps(); 2]; 8];
-            for (i, row) in acc.iter_mut().enumerate() {
-                row[0] = _mm512_loadu_ps(c.add(i * ldc));
-                row[1] = _mm512_loadu_ps(c.add(i * ldc + 16));
-            }
-            for p in 0..kc {
-                let b0 = _mm512_loadu_ps(b.add(32 * p));
-                let b1 = _mm512_loadu_ps(b.add(32 * p + 16));
-                let ap = a.add(8 * p);
-                for (i, row) in acc.iter_mut().enumerate() {
-                    let ai = _mm512_set1_ps(*ap.add(i));
-                    if FUSED {
-                        row[0] = _mm512_fmadd_ps(ai, b0, row[0]);
-                        row[1] = _mm512_fmadd_ps(ai, b1, row[1]);
-                    } else {
-                        row[0] = _mm512_add_ps(row[0], _mm512_mul_ps(ai, b0));
-                        row[1] = _mm512_add_ps(row[1], _mm512_mul_ps(ai, b1));
-                    }
-                }
-            }
-            for (i, row) in acc.iter().enumerate() {
-                _mm512_storeu_ps(c.add(i * ldc), row[0]);
-                _mm512_storeu_ps(c.add(i * ldc + 16), row[1]);
-            }
-        }
-    }
 }
 
 #[cfg(all(not(miri), target_arch = "aarch64", target_feature = "neon"))]
 mod arm {
     use core::arch::aarch64::*;
 
-    /// 8 × 8 tile, two `q` accumulators per row.
-    ///
-    /// # Safety
-    /// `a` must be valid for `kc·8` reads, `b` for `kc·8`, `c` for reads and writes of
-    /// `c[i·ldc + j]`, `i < 8`, `j < 8`; NEON must be enabled.
-    #[target_feature(enable = "neon")]
-    pub(super) unsafe fn neon_8x8<const FUSED: bool>(
-        kc: usize,
-        a: *const f32,
-        b: *const f32,
-        c: *mut f32,
-        ldc: usize,
-    ) {
-        // SAFETY: every offset below stays inside the extents the caller guarantees: rows
-        // i < 8 of `c` at i·ldc + {0, 4} (4 lanes each), step p < kc of `b` at 8·p + {0, 4}
-        // and of `a` at 8·p + i.
-        unsafe {
-            let mut acc = [[vdupq_n_f32(0.0); 2]; 8];
-            for (i, row) in acc.iter_mut().enumerate() {
-                row[0] = vld1q_f32(c.add(i * ldc));
-                row[1] = vld1q_f32(c.add(i * ldc + 4));
-            }
-            for p in 0..kc {
-                let b0 = vld1q_f32(b.add(8 * p));
-                let b1 = vld1q_f32(b.add(8 * p + 4));
-                let ap = a.add(8 * p);
-                for (i, row) in acc.iter_mut().enumerate() {
-                    let ai = vdupq_n_f32(*ap.add(i));
-                    if FUSED {
-                        row[0] = vfmaq_f32(row[0], b0, ai);
-                        row[1] = vfmaq_f32(row[1], b1, ai);
-                    } else {
-                        row[0] = vaddq_f32(row[0], vmulq_f32(b0, ai));
-                        row[1] = vaddq_f32(row[1], vmulq_f32(b1, ai));
-                    }
-                }
-            }
-            for (i, row) in acc.iter().enumerate() {
-                vst1q_f32(c.add(i * ldc), row[0]);
-                vst1q_f32(c.add(i * ldc + 4), row[1]);
-            }
-        }
+    /// `c + a·b` in one rounding (NEON's operand order is accumulator first).
+    #[inline(always)]
+    unsafe fn neon_fma(a: float32x4_t, b: float32x4_t, c: float32x4_t) -> float32x4_t {
+        // SAFETY: NEON is enabled on this target.
+        unsafe { vfmaq_f32(c, b, a) }
     }
+
+    tile_kernel!(
+        /// 8 × 8 tile, two `q` accumulators per row (NEON).
+        neon_8x8, "neon", 8, 4, vdupq_n_f32(0.0), vld1q_f32, vst1q_f32, vdupq_n_f32,
+        vaddq_f32, vmulq_f32, neon_fma
+    );
 }
