@@ -370,6 +370,13 @@ fn neon_run(_: bool, _: usize, _: &[f32], _: &[f32], _: &mut [f32], _: usize) {}
 /// The generated function's safety contract: `a` valid for `kc·MR` reads, `b` for
 /// `kc·2·LANES`, `c` for reads and writes of `c[i·ldc + j]`, `i < MR`, `j < 2·LANES`; the CPU
 /// must have the named target features.
+#[cfg(all(
+    not(miri),
+    any(
+        target_arch = "x86_64",
+        all(target_arch = "aarch64", target_feature = "neon")
+    )
+))]
 macro_rules! tile_kernel {
     (
         $(#[$doc:meta])* $name:ident, $feature:literal, $mr:literal, $lanes:literal,
