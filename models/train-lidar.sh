@@ -31,8 +31,10 @@ export GLIBC_TUNABLES=glibc.malloc.mmap_threshold=4294967295:glibc.malloc.trim_t
 export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-1}
 # Adam's initial learning rate: 1e-4 (the official value) until step 751 (SPEAL) and 851
 # (ablation) of the present runs, 5e-4 since: the CPU budget is ~10 000 steps, not the
-# official ~200 000 (the log's "resumed" lines record each change).
-LR=${LR:-5e-4}
+# official ~200 000 (the log's "resumed" lines record each change); back to 1e-4 from steps
+# 5 838 (speal-warm) and 16 095 (ablation), once both runs' losses had been flat at 5e-4 for
+# ~2 000 steps.
+LR=${LR:-1e-4}
 # Largest relative heading of the rotation augmentation, degrees: any heading (180) until
 # steps 2 342 (SPEAL) and 2 624 (ablation) of the present runs, 45 since (the log's "resumed"
 # lines record it). The superpoint features did not learn invariance to any heading within the
