@@ -30,19 +30,20 @@ struct Shipped {
 }
 
 const SHIPPED: [Shipped; 2] = [
-    // kitti but 001, 003 and 009; kitti-cs but 002. None within 10 % of a threshold.
+    // kitti but 003; kitti-cs but 002. None within 10 % of a threshold.
     Shipped {
         path: "models/default/speal-lidar.speal",
         num_skeleton: 16,
-        registered: [7, 9],
+        registered: [9, 9],
         near_threshold: 0,
     },
-    // All of kitti 000–009; kitti-cs but 004. None within 10 % of a threshold.
+    // All of kitti 000–009; kitti-cs but 002, which failed at RTE 2.03 m (within 10 % of the
+    // threshold).
     Shipped {
         path: "models/geotransformer-lidar.speal",
         num_skeleton: 0,
         registered: [10, 9],
-        near_threshold: 0,
+        near_threshold: 1,
     },
 ];
 
