@@ -11,6 +11,14 @@ pub const REGION_ALIGN: usize = 64;
 /// Alignment the arena's first byte must have.
 pub const ARENA_ALIGN: usize = 8;
 
+/// Typed view of an arena buffer's bytes; a misaligned buffer or a length that is not a
+/// whole number of `T` is [`Error::MemoryMisaligned`].
+pub fn typed<T: bytemuck::Pod>(bytes: &mut [u8]) -> Result<&mut [T]> {
+    bytemuck::try_cast_slice_mut(bytes).map_err(|_| Error::MemoryMisaligned {
+        required: core::mem::align_of::<T>() as u32,
+    })
+}
+
 /// Size arithmetic of the workspace plan, saturating at `usize::MAX`.
 ///
 /// Sizes are only multiplied, added, maximised and rounded up (the few divisions and minima

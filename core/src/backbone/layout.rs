@@ -621,9 +621,4 @@ fn range(b: &Buffer, len: usize) -> core::ops::Range<usize> {
     }
 }
 
-/// Typed view of a buffer's bytes.
-pub fn typed<T: bytemuck::Pod>(bytes: &mut [u8]) -> Result<&mut [T]> {
-    bytemuck::try_cast_slice_mut(bytes).map_err(|_| Error::MemoryMisaligned {
-        required: core::mem::align_of::<T>() as u32,
-    })
-}
+pub use crate::arena::typed;

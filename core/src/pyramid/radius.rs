@@ -513,9 +513,7 @@ pub fn radius_table_in<'o>(
 ) -> Result<Table<'o>> {
     fn cast<I: TableIndex>(out: &mut [u8]) -> Result<&mut [I]> {
         let whole = out.len() / core::mem::size_of::<I>() * core::mem::size_of::<I>();
-        bytemuck::try_cast_slice_mut(&mut out[..whole]).map_err(|_| Error::MemoryMisaligned {
-            required: core::mem::align_of::<I>() as u32,
-        })
+        crate::arena::typed(&mut out[..whole])
     }
     if narrow(supports.points.len()) {
         radius_table::<u16>(queries, supports, radius, limit, cast(out)?, scratch)
